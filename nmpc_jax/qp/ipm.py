@@ -1,0 +1,334 @@
+"""Primal-dual interior-point method (Mehrotra predictor-corrector) for the OCP QP (20).
+
+With slacks s = C x + D u + d >= 0 and multipliers lambda >= 0 (Lagrangian
+L = cost + sum pi_k^T (A x_k + B u_k + b_k - x_{k+1}) - sum lambda_k^T (C x_k + D u_k + d_k)),
+eliminating (ds, dlambda) from the Newton system leaves an equality-constrained LQ problem in
+(dx, du) with the condensed Hessian
+
+  H~_k = H_k + G_k^T Sigma_k G_k,   Sigma = lambda / s,   G = [C D],
+
+and gradient  H z + g + G^T (Sigma r_c + (c_corr - sigma mu) / s),  r_c = G z + d - s,
+
+whose costates are the *new* dynamics multipliers.  One Riccati factorisation of H~ per iteration
+serves both the predictor (sigma = 0) and the corrector (Mehrotra's sigma = (mu_aff / mu)^3 and
+second-order term c_corr = ds_aff * dlambda_aff); the corrector only repeats the vector sweeps.
+No dense N (nx + nu) KKT matrix is ever formed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from nmpc_jax.qp import riccati
+from nmpc_jax.qp.types import OCPQP, QPIterate, QPSolution
+from nmpc_jax.types import Array, SolverStats, Status
+
+_RUNNING = -1
+
+
+@dataclasses.dataclass(frozen=True)
+class IPMOptions:
+    """Static options of the interior-point method (hashable, so usable as a static jit argument).
+
+    max_iterations:         iteration cap (MAX_ITERATIONS status when reached).
+    tolerance:              relative tolerance on the primal, dual and complementarity residuals;
+                            None picks 1e-10 for float64 and 1e-5 for float32.
+    fraction_to_boundary:   tau of the step length rule s + alpha ds >= (1 - tau) s.
+    warm_start_floor:       slacks and multipliers of a warm start are raised to at least this
+                            (relative to the problem scale) so the iterate is strictly interior.
+    infeasibility_threshold: multipliers (or slacks) beyond this times the problem scale are
+                            taken as the certificate of primal (dual) infeasibility.
+    unroll:                 unroll factor of the Riccati scans (speed vs compile time).
+    """
+
+    max_iterations: int = 30
+    tolerance: float | None = None
+    fraction_to_boundary: float = 0.995
+    warm_start_floor: float = 1e-4
+    infeasibility_threshold: float = 1e10
+    unroll: int = 1
+
+    def __post_init__(self):
+        if self.max_iterations < 1:
+            raise ValueError(f"max_iterations must be >= 1, got {self.max_iterations}.")
+        if self.tolerance is not None and not self.tolerance > 0:
+            raise ValueError(f"tolerance must be positive, got {self.tolerance}.")
+        if not 0.0 < self.fraction_to_boundary < 1.0:
+            raise ValueError("fraction_to_boundary must lie in (0, 1).")
+        if self.unroll < 1:
+            raise ValueError(f"unroll must be >= 1, got {self.unroll}.")
+
+
+def default_tolerance(dtype) -> float:
+    return 1e-10 if jnp.finfo(dtype).bits == 64 else 1e-5
+
+
+def _mv(m: Array, v: Array) -> Array:
+    return jnp.einsum("kij,kj->ki", m, v)
+
+
+def _mtv(m: Array, v: Array) -> Array:
+    return jnp.einsum("kji,kj->ki", m, v)
+
+
+def _condensed_hessian(qp: OCPQP, sigma: Array):
+    """H~ = H + G^T Sigma G blocks: (Q~ (N+1), S~, R~)."""
+    sc = sigma[..., None] * qp.C
+    sd = sigma[..., None] * qp.D
+    q_t = qp.Q.at[:-1].add(jnp.einsum("kci,kcj->kij", qp.C, sc))
+    s_t = qp.S + jnp.einsum("kci,kcj->kij", qp.D, sc)
+    r_t = qp.R + jnp.einsum("kci,kcj->kij", qp.D, sd)
+    return q_t, s_t, r_t
+
+
+def _costates(qp: OCPQP, x: Array, u: Array, lam: Array, unroll: int) -> Array:
+    """Dynamics multipliers (N, nx) that satisfy the state rows of stationarity exactly:
+    pi_{N-1} = Q_N x_N + q_N,  pi_{k-1} = Q_k x_k + S_k^T u_k + q_k - C_k^T lam_k + A_k^T pi_k.
+
+    Recovering pi from the primal-dual iterate this way (instead of the Riccati costates
+    P x + p, whose terms grow like lambda / s near an active state constraint) keeps the dual
+    residual measurable to round-off at the end of the solve.
+    """
+    grad_x = _mv(qp.Q[:-1], x[:-1]) + _mtv(qp.S, u) + qp.q[:-1] - _mtv(qp.C, lam)
+    pi_last = qp.Q[-1] @ x[-1] + qp.q[-1]
+
+    def body(pi_k, stage):
+        g_k, a_k = stage
+        pi_prev = g_k + a_k.T @ pi_k
+        return pi_prev, pi_prev
+
+    _, pis = jax.lax.scan(body, pi_last, (grad_x[1:], qp.A[1:]), reverse=True, unroll=unroll)
+    return jnp.concatenate([pis, pi_last[None]], axis=0)
+
+
+def _residuals(qp: OCPQP, it: QPIterate):
+    """Dynamics residual (N, nx), inequality residual r_c = G z + d - s (N, nc), the cost gradient
+    parts (H z + g) and the stationarity residual (its input rows; ``it.pi`` comes from
+    ``_costates``, which zeroes the state rows)."""
+    xk = it.x[:-1]
+    r_dyn = _mv(qp.A, xk) + _mv(qp.B, it.u) + qp.b - it.x[1:]
+    r_c = _mv(qp.C, xk) + _mv(qp.D, it.u) + qp.d - it.s
+    grad_x = _mv(qp.Q[:-1], xk) + _mtv(qp.S, it.u) + qp.q[:-1]
+    grad_u = _mv(qp.S, xk) + _mv(qp.R, it.u) + qp.r
+    grad_n = qp.Q[-1] @ it.x[-1] + qp.q[-1]
+    stat_u = grad_u + _mtv(qp.B, it.pi) - _mtv(qp.D, it.lam)
+    return r_dyn, r_c, (grad_x, grad_u, grad_n), jnp.max(jnp.abs(stat_u))
+
+
+def _max_step(v: Array, dv: Array) -> Array:
+    """Largest alpha in (0, 1] with v + alpha dv >= 0 (v > 0)."""
+    ratio = jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
+    return jnp.minimum(1.0, jnp.min(ratio))
+
+
+def _scales(qp: OCPQP):
+    def amax(a):
+        return jnp.max(jnp.abs(a)) if a.size else jnp.zeros((), a.dtype)
+
+    one = jnp.ones((), qp.q.dtype)
+    primal = jnp.maximum(one, jnp.maximum(jnp.maximum(amax(qp.b), amax(qp.d)), amax(qp.x0)))
+    dual = jnp.maximum(one, jnp.maximum(amax(qp.q), amax(qp.r)))
+    return primal, dual
+
+
+def _all_finite(tree) -> Array:
+    leaves = jax.tree.leaves(tree)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in leaves]))
+
+
+def initial_iterate(qp: OCPQP, warm_start: QPIterate | None, floor: float) -> QPIterate:
+    """A strictly interior starting point: the warm start (slacks and multipliers floored), or
+    the zero primal with s = max(G z + d, 1), lambda = 1."""
+    n, nx = qp.b.shape
+    nu = qp.r.shape[1]
+    nc = qp.d.shape[1]
+    dtype = qp.q.dtype
+    primal_scale, dual_scale = _scales(qp)
+    if warm_start is None:
+        x = jnp.zeros((n + 1, nx), dtype).at[0].set(qp.x0)
+        u = jnp.zeros((n, nu), dtype)
+        c = _mv(qp.C, x[:-1]) + _mv(qp.D, u) + qp.d
+        s = jnp.maximum(c, 1.0)
+        lam = jnp.ones((n, nc), dtype)
+        return QPIterate(x=x, u=u, pi=jnp.zeros((n, nx), dtype), lam=lam, s=s)
+    x = warm_start.x.at[0].set(qp.x0)
+    c = _mv(qp.C, x[:-1]) + _mv(qp.D, warm_start.u) + qp.d
+    s = jnp.maximum(jnp.maximum(c, warm_start.s), floor * primal_scale)
+    lam = jnp.maximum(warm_start.lam, floor * dual_scale)
+    return QPIterate(x=x, u=warm_start.u, pi=warm_start.pi, lam=lam, s=s)
+
+
+def solve_qp(
+    qp: OCPQP, warm_start: QPIterate | None = None, options: IPMOptions = IPMOptions()
+) -> QPSolution:
+    """Solve the OCP QP (20) by Mehrotra's predictor-corrector interior-point method.
+
+    Pure and vmappable; nothing raises inside: the outcome is ``QPSolution.status`` (a
+    ``Status``) and on NONFINITE / NOT_POSITIVE_DEFINITE / INFEASIBLE the returned iterate is the
+    last finite one (the starting point at worst).
+    """
+    _validate_qp(qp, warm_start)
+    dtype = qp.q.dtype
+    tol = options.tolerance if options.tolerance is not None else default_tolerance(dtype)
+    tau = options.fraction_to_boundary
+    unroll = options.unroll
+    primal_scale, dual_scale = _scales(qp)
+    nc_total = qp.d.size
+    mu_scale = jnp.maximum(primal_scale, dual_scale)
+
+    data_ok = _all_finite(qp) & (
+        _all_finite(warm_start) if warm_start is not None else jnp.asarray(True)
+    )
+    init = initial_iterate(qp, warm_start, options.warm_start_floor)
+    init = jax.tree.map(lambda a: jnp.where(data_ok, a, jnp.zeros_like(a)), init)
+
+    def measure(it: QPIterate):
+        it = it._replace(pi=_costates(qp, it.x, it.u, it.lam, unroll))
+        r_dyn, r_c, grads, stationarity = _residuals(qp, it)
+        primal = jnp.maximum(jnp.max(jnp.abs(r_dyn)), jnp.max(jnp.abs(r_c)) if nc_total else 0.0)
+        mu = jnp.sum(it.s * it.lam) / max(nc_total, 1)
+        return it, r_dyn, r_c, grads, SolverStats(
+            iterations=jnp.zeros((), jnp.int32),
+            primal_residual=primal.astype(dtype),
+            dual_residual=stationarity.astype(dtype),
+            complementarity=mu.astype(dtype),
+        )
+
+    def converged(stats: SolverStats) -> Array:
+        return (
+            (stats.primal_residual <= tol * primal_scale)
+            & (stats.dual_residual <= tol * dual_scale)
+            & (stats.complementarity <= tol * mu_scale)
+        )
+
+    def newton_gradient(it, r_c, grads, corr_mu):
+        """Gradient (q~, r~) of the condensed LQ step for the complementarity target corr_mu."""
+        grad_x, grad_u, grad_n = grads
+        w = (it.lam * r_c - corr_mu) / it.s
+        q_t = jnp.concatenate([grad_x + _mtv(qp.C, w), grad_n[None]], axis=0)
+        r_t = grad_u + _mtv(qp.D, w)
+        return q_t, r_t
+
+    def finish_direction(it, dx, du, r_c, corr_mu):
+        ds = _mv(qp.C, dx[:-1]) + _mv(qp.D, du) + r_c
+        # lam ds + s dlam = -(s lam - corr_mu)  =>  dlam = (corr_mu - s lam - lam ds) / s
+        dlam = (corr_mu - it.s * it.lam - it.lam * ds) / it.s
+        return ds, dlam
+
+    def body(carry):
+        it, k, status, stats, _ = carry
+        r_dyn, r_c, grads = carry[4]
+        sigma_barrier = it.lam / it.s
+        q_h, s_h, r_h = _condensed_hessian(qp, sigma_barrier)
+        mu = jnp.sum(it.s * it.lam) / max(nc_total, 1)
+
+        # Predictor (affine scaling): target s lam = 0; factorisation fused with its vector pass.
+        zero = jnp.zeros_like(it.s)
+        q_t, r_t = newton_gradient(it, r_c, grads, zero)
+        factor, vec = riccati.factorize(q_h, s_h, r_h, q_t, r_t, qp.A, qp.B, r_dyn, unroll)
+        dx0 = jnp.zeros_like(qp.x0)
+        dx, du, _ = riccati.forward(factor, vec, qp.A, qp.B, r_dyn, dx0, unroll)
+        ds_aff, dlam_aff = finish_direction(it, dx, du, r_c, zero)
+        alpha_aff = jnp.minimum(_max_step(it.s, ds_aff), _max_step(it.lam, dlam_aff))
+        mu_aff = jnp.sum((it.s + alpha_aff * ds_aff) * (it.lam + alpha_aff * dlam_aff)) / max(
+            nc_total, 1
+        )
+        sigma = jnp.clip((mu_aff / jnp.maximum(mu, jnp.finfo(dtype).tiny)) ** 3, 0.0, 1.0)
+
+        # Corrector: centring sigma mu and Mehrotra's second-order term, same factorisation.
+        # The centring target never goes below a tenth of the complementarity tolerance: driving
+        # mu to round-off only inflates lambda / s (and the condition of H~) without improving
+        # the solution, and the dual residual then stalls at that conditioning.
+        mu_target = jnp.maximum(sigma * mu, 0.1 * tol * mu_scale)
+        target = mu_target - ds_aff * dlam_aff
+        q_t, r_t = newton_gradient(it, r_c, grads, target)
+        vec = riccati.solve_vector(factor, q_t, r_t, qp.A, qp.B, r_dyn, unroll)
+        dx, du, _ = riccati.forward(factor, vec, qp.A, qp.B, r_dyn, dx0, unroll)
+        ds, dlam = finish_direction(it, dx, du, r_c, target)
+        alpha = jnp.minimum(1.0, tau * jnp.minimum(_max_step(it.s, ds), _max_step(it.lam, dlam)))
+
+        new = QPIterate(
+            x=it.x + alpha * dx,
+            u=it.u + alpha * du,
+            pi=it.pi,
+            lam=it.lam + alpha * dlam,
+            s=it.s + alpha * ds,
+        )
+        factor_ok = jnp.all(jnp.isfinite(factor.L))
+        new_ok = _all_finite(new)
+        diverged = (jnp.max(new.lam) > options.infeasibility_threshold * dual_scale) | (
+            jnp.max(new.s) > options.infeasibility_threshold * primal_scale
+        )
+        fail = jnp.where(
+            ~factor_ok,
+            jnp.int32(Status.NOT_POSITIVE_DEFINITE),
+            jnp.where(~new_ok, jnp.int32(Status.NONFINITE),
+                      jnp.where(diverged, jnp.int32(Status.INFEASIBLE), jnp.int32(_RUNNING))),
+        )
+        keep_old = fail != _RUNNING
+        it_next = jax.tree.map(lambda a, b: jnp.where(keep_old, a, b), it, new)
+        it_next, r_dyn_n, r_c_n, grads_n, new_stats = measure(it_next)
+        k_next = k + 1
+        status_next = jnp.where(
+            keep_old,
+            fail,
+            jnp.where(
+                converged(new_stats),
+                jnp.int32(Status.SUCCESS),
+                jnp.where(k_next >= options.max_iterations, jnp.int32(Status.MAX_ITERATIONS),
+                          jnp.int32(_RUNNING)),
+            ),
+        )
+        return (it_next, k_next, status_next, new_stats._replace(iterations=k_next),
+                (r_dyn_n, r_c_n, grads_n))
+
+    init, r_dyn0, r_c0, grads0, stats0 = measure(init)
+    status0 = jnp.where(
+        ~data_ok,
+        jnp.int32(Status.NONFINITE),
+        jnp.where(converged(stats0), jnp.int32(Status.SUCCESS), jnp.int32(_RUNNING)),
+    )
+    it, _, status, stats, _ = jax.lax.while_loop(
+        lambda c: c[2] == _RUNNING,
+        body,
+        (init, jnp.zeros((), jnp.int32), status0, stats0, (r_dyn0, r_c0, grads0)),
+    )
+    return QPSolution(iterate=it, status=status, stats=stats)
+
+
+def _validate_qp(qp: OCPQP, warm_start: QPIterate | None) -> None:
+    if not isinstance(qp, OCPQP):
+        raise ValueError(f"expected an OCPQP, got {type(qp).__name__}.")
+    if qp.b.ndim != 2:
+        raise ValueError(
+            f"qp.b must have shape (N, nx) (vmap for batches), got {tuple(qp.b.shape)}."
+        )
+    n, nx = qp.b.shape
+    nu, nc = qp.r.shape[-1], qp.d.shape[-1]
+    if n < 1:
+        raise ValueError("the QP horizon N must be at least 1.")
+    shapes = {
+        "Q": (n + 1, nx, nx), "S": (n, nu, nx), "R": (n, nu, nu), "q": (n + 1, nx),
+        "r": (n, nu), "A": (n, nx, nx), "B": (n, nx, nu), "b": (n, nx), "C": (n, nc, nx),
+        "D": (n, nc, nu), "d": (n, nc), "x0": (nx,),
+    }
+    dtype = qp.q.dtype
+    for name, shape in shapes.items():
+        value = getattr(qp, name)
+        if tuple(value.shape) != shape:
+            raise ValueError(f"qp.{name} must have shape {shape}, got {tuple(value.shape)}.")
+        if value.dtype != dtype:
+            raise ValueError(f"qp.{name} has dtype {value.dtype}; all QP data must be {dtype}.")
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise ValueError(f"QP data must be floating point, got {dtype}.")
+    if warm_start is not None:
+        ws_shapes = {"x": (n + 1, nx), "u": (n, nu), "pi": (n, nx), "lam": (n, nc), "s": (n, nc)}
+        for name, shape in ws_shapes.items():
+            value = getattr(warm_start, name)
+            if tuple(value.shape) != shape:
+                raise ValueError(
+                    f"warm_start.{name} must have shape {shape}, got {tuple(value.shape)}."
+                )
