@@ -1,0 +1,1 @@
+"""Reference generator of section V: gait scheduler, robocentric stepping, state / force refs."""

@@ -1,0 +1,309 @@
+"""Reference generator of section V: x_ref, u_ref, contact sequence, footholds, normals and mu.
+
+State reference, eq. (10).  The user command (v_x, v_y) is given in the horizontal frame H of the
+current pose (CoM frame with z along gravity, i.e. rotated by the current yaw only) and
+omega^usr = (0, 0, omega_z).  Eq. (10) adds the tangential velocity omega^usr x p_c^ref to the
+command; with p_c^ref measured from the current CoM and v^usr rotated into the world frame by the
+current yaw, its solution is the command rotated by the reference yaw,
+
+    v_ref,k = R_z(psi_k) H v^usr,
+
+(d/dt (v + omega x p) = omega x (v + omega x p): the velocity rotates at omega_z), which is what is
+used, so the velocity reference and the yaw reference rotate together exactly.  Position and yaw
+are then integrated with explicit Euler in the world frame with the stage sampling times
+``model.dt``:
+
+    p_k+1 = p_k + dt_k v_ref,k,    psi_k+1 = psi_k + dt_k [E^-1(Phi_ref,k) omega^usr]_z,
+
+starting from the current x-y position and yaw.  Roll and pitch references are 0 and the CoM
+frame angular velocity reference is omega^usr (equal to R^T omega^usr since roll = pitch = 0).
+The z reference and the vertical velocity reference are not tracked (weight 0, Table 2); x_ref z
+holds the current height and v_z = 0, which keeps x_ref usable as an initial guess.
+
+Force reference: m g / n_stance on f_z of each stance foot (``nmpc_jax.ocp.force_reference``).
+Contact sequence: eq. (11) from the gait counter (``gait``); footholds, normals: (12)-(13) and the
+foothold adaptation (``stepping``); mu per foot from the parameters.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nmpc_jax.ocp import (
+    DEFAULT_DT,
+    DEFAULT_FORCE_MAX,
+    DEFAULT_FORCE_MIN,
+    DEFAULT_FRICTION,
+    DEFAULT_HIP_TO_FOOT,
+    force_reference,
+    make_stage_data,
+)
+from nmpc_jax.reference import gait as gait_lib
+from nmpc_jax.reference import stepping
+from nmpc_jax.reference.gait import GaitParams, GaitState
+from nmpc_jax.reference.stepping import FootholdParams
+from nmpc_jax.rotations import euler_rates_from_world_omega
+from nmpc_jax.terrain import Heightmap
+from nmpc_jax.types import NUM_FEET, NX, Array, ModelData, StageData
+
+
+class Command(NamedTuple):
+    """User command.
+
+    velocity: (v_x, v_y) of the CoM in the horizontal frame H [m/s]   (2,)
+    yaw_rate: omega_z^usr [rad/s]                                      ()
+    """
+
+    velocity: Array
+    yaw_rate: Array
+
+
+class GeneratorParams(NamedTuple):
+    """Traced parameters of the reference generator (the stage sampling times are ``model.dt``).
+
+    gait:                 GaitParams (offsets, duty factors, cycle time)
+    step_scale:           alpha of eq. (13)                                  ()
+    footholds:            FootholdParams (edge margin, slope limit)
+    friction_coefficient: mu of each foot                                    (4,)
+    force_min:            lower bound of the normal force [N]                ()
+    force_max:            upper bound of the normal force [N]                ()
+    hip_to_foot_ref:      C p_hf^ref of the mobility cost (2c) [m]           (4, 3)
+    control_period:       time between two calls [s] (gait counter advance)  ()
+    sync_window:          early / late touchdown window, fraction of swing  ()
+    """
+
+    gait: GaitParams
+    step_scale: Array
+    footholds: FootholdParams
+    friction_coefficient: Array
+    force_min: Array
+    force_max: Array
+    hip_to_foot_ref: Array
+    control_period: Array
+    sync_window: Array
+
+
+def make_command(velocity=(0.0, 0.0), yaw_rate=0.0, dtype=jnp.float64) -> Command:
+    return Command(jnp.asarray(velocity, dtype), jnp.asarray(yaw_rate, dtype))
+
+
+def generator_params(
+    gait: GaitParams | None = None,
+    *,
+    step_scale=stepping.DEFAULT_STEP_SCALE,
+    edge_margin=stepping.DEFAULT_EDGE_MARGIN,
+    max_slope=stepping.DEFAULT_MAX_SLOPE,
+    friction_coefficient=DEFAULT_FRICTION,
+    force_min=DEFAULT_FORCE_MIN,
+    force_max=DEFAULT_FORCE_MAX,
+    hip_to_foot_ref=DEFAULT_HIP_TO_FOOT,
+    control_period=DEFAULT_DT,
+    sync_window=gait_lib.DEFAULT_SYNC_WINDOW,
+    dtype=jnp.float64,
+) -> GeneratorParams:
+    """GeneratorParams with the paper's defaults (walk gait, mu = 0.7, 0 <= f_z <= 500 N,
+    p_hf^ref = (0, 0, -0.55) m, 25 Hz re-planning); see ``stepping`` for alpha and the limits."""
+    gait = gait_lib.walk(dtype=dtype) if gait is None else gait
+    params = GeneratorParams(
+        gait=jax.tree.map(lambda a: jnp.asarray(a, dtype), gait),
+        step_scale=jnp.asarray(step_scale, dtype),
+        footholds=stepping.foothold_params(edge_margin, max_slope, dtype),
+        friction_coefficient=jnp.broadcast_to(jnp.asarray(friction_coefficient, dtype), (4,)),
+        force_min=jnp.asarray(force_min, dtype),
+        force_max=jnp.asarray(force_max, dtype),
+        hip_to_foot_ref=jnp.broadcast_to(jnp.asarray(hip_to_foot_ref, dtype), (NUM_FEET, 3)),
+        control_period=jnp.asarray(control_period, dtype),
+        sync_window=jnp.asarray(sync_window, dtype),
+    )
+    validate_params(params)
+    return params
+
+
+def _is_concrete(value) -> bool:
+    return not isinstance(value, jax.core.Tracer)
+
+
+def validate_params(params: GeneratorParams) -> None:
+    """Raise ValueError on parameters of the wrong shape or (when concrete) value."""
+    if not isinstance(params, GeneratorParams):
+        raise ValueError(f"expected GeneratorParams, got {type(params).__name__}.")
+    gait_lib.validate_gait(params.gait)
+    shapes = {
+        "step_scale": (params.step_scale, ()),
+        "footholds.margin": (params.footholds.margin, ()),
+        "footholds.max_slope": (params.footholds.max_slope, ()),
+        "friction_coefficient": (params.friction_coefficient, (NUM_FEET,)),
+        "force_min": (params.force_min, ()),
+        "force_max": (params.force_max, ()),
+        "hip_to_foot_ref": (params.hip_to_foot_ref, (NUM_FEET, 3)),
+        "control_period": (params.control_period, ()),
+        "sync_window": (params.sync_window, ()),
+    }
+    for name, (value, shape) in shapes.items():
+        if jnp.shape(value) != shape:
+            raise ValueError(f"params.{name} must have shape {shape}, got {jnp.shape(value)}.")
+    checks = (
+        ("friction_coefficient", params.friction_coefficient, lambda v: v > 0, "positive"),
+        ("force_min", params.force_min, lambda v: v >= 0, "non-negative"),
+        ("control_period", params.control_period, lambda v: v > 0, "positive (s)"),
+        ("footholds.margin", params.footholds.margin, lambda v: v >= 0, "non-negative (m)"),
+        ("sync_window", params.sync_window, lambda v: (v >= 0) & (v <= 1), "in [0, 1]"),
+    )
+    for name, value, predicate, what in checks:
+        if _is_concrete(value):
+            v = np.asarray(value)
+            if not (np.all(np.isfinite(v)) and np.all(predicate(v))):
+                raise ValueError(f"params.{name} must be {what}, got {v}.")
+    if _is_concrete(params.force_min) and _is_concrete(params.force_max):
+        if not float(params.force_max) > float(params.force_min):
+            raise ValueError("params.force_max must be greater than params.force_min.")
+
+
+def _validate_inputs(x, foot_positions, command, gait_state, heightmap, model, horizon) -> None:
+    if not isinstance(horizon, int) or horizon < 1:
+        raise ValueError(f"horizon must be a positive Python int (static), got {horizon!r}.")
+    if not isinstance(command, Command):
+        raise ValueError(f"command must be a Command, got {type(command).__name__}.")
+    if not isinstance(gait_state, GaitState):
+        raise ValueError(f"gait_state must be a GaitState, got {type(gait_state).__name__}.")
+    if not isinstance(heightmap, Heightmap):
+        raise ValueError(
+            f"heightmap must be a terrain.Heightmap (build one with terrain.flat / "
+            f"make_heightmap), got {type(heightmap).__name__}."
+        )
+    if not isinstance(model, ModelData):
+        raise ValueError(
+            f"model must be ModelData (nmpc_jax.ocp.make_model_data), got {type(model).__name__}."
+        )
+    for name, value, shape in (
+        ("x", x, (NX,)),
+        ("foot_positions", foot_positions, (NUM_FEET, 3)),
+        ("command.velocity", command.velocity, (2,)),
+        ("command.yaw_rate", command.yaw_rate, ()),
+        ("gait_state.phase", gait_state.phase, ()),
+        ("model.dt", model.dt, (horizon,)),
+        ("model.hip_offsets", model.hip_offsets, (horizon, NUM_FEET, 3)),
+    ):
+        if jnp.shape(value) != shape:
+            hint = " (ModelData must be built for the same horizon)" if "model" in name else ""
+            raise ValueError(f"{name} must have shape {shape}, got {jnp.shape(value)}{hint}.")
+
+
+def state_reference(x: Array, command: Command, dt: Array) -> Array:
+    """x_ref (N + 1, 12) of eq. (10) (module docstring).
+
+    x:   current state (12,);  dt: stage sampling times (N,)
+    """
+    dtype = x.dtype
+    omega = jnp.stack([jnp.zeros_like(command.yaw_rate), jnp.zeros_like(command.yaw_rate),
+                       command.yaw_rate])
+
+    def euler_step(carry, dt_k):
+        p_xy, yaw = carry
+        c, s = jnp.cos(yaw), jnp.sin(yaw)
+        v_xy = jnp.stack([c * command.velocity[0] - s * command.velocity[1],
+                          s * command.velocity[0] + c * command.velocity[1]])
+        euler = jnp.stack([jnp.zeros_like(yaw), jnp.zeros_like(yaw), yaw])
+        yaw_rate = euler_rates_from_world_omega(euler, omega)[2]
+        return (p_xy + dt_k * v_xy, yaw + dt_k * yaw_rate), (p_xy, yaw, v_xy)
+
+    last_dt = dt[-1:]
+    _, (p_xy, yaw, v_xy) = jax.lax.scan(euler_step, (x[0:2], x[8]), jnp.concatenate([dt, last_dt]))
+    n1 = dt.shape[0] + 1
+    zeros = jnp.zeros((n1,), dtype)
+    return jnp.stack(
+        [p_xy[:, 0], p_xy[:, 1], jnp.full((n1,), x[2], dtype),
+         v_xy[:, 0], v_xy[:, 1], zeros,
+         zeros, zeros, yaw,
+         zeros + omega[0], zeros + omega[1], zeros + omega[2]],
+        axis=-1,
+    )
+
+
+def generate(
+    x: Array,
+    foot_positions: Array,
+    command: Command,
+    gait_state: GaitState,
+    heightmap: Heightmap,
+    model: ModelData,
+    params: GeneratorParams,
+    *,
+    horizon: int,
+    measured_contacts: Array | None = None,
+    search_radius: int = stepping.DEFAULT_SEARCH_RADIUS,
+) -> tuple[StageData, GaitState]:
+    """StageData of one horizon and the gait state for the next call (section V).
+
+    x:                 current state estimate (p_c, v_c, Phi, C omega)           (12,)
+    foot_positions:    current feet, world                                       (4, 3)
+    command:           Command (horizontal-frame velocity, yaw rate)
+    gait_state:        gait counter
+    heightmap:         terrain.Heightmap
+    model:             ModelData of the horizon (mass, gravity, hip offsets, dt)
+    params:            GeneratorParams
+    horizon:           N, static; must match model
+    measured_contacts: optional (4,) haptic contacts; when given, the gait counter is first
+                       re-synchronised (``gait.synchronize``, Fig. 6)
+    search_radius:     static foothold-search half-width in cells
+    returns            (StageData, gait state advanced by params.control_period); stage k of
+                       the StageData starts at the (re-synchronised) phase of ``gait_state``
+    """
+    _validate_inputs(x, foot_positions, command, gait_state, heightmap, model, horizon)
+    validate_params(params)
+    x = jnp.asarray(x)
+    foot_positions = jnp.asarray(foot_positions, x.dtype)
+    if measured_contacts is not None:
+        gait_state = gait_lib.synchronize(
+            gait_state, params.gait, measured_contacts, window=params.sync_window
+        )
+    dt = model.dt
+    contact_flags = gait_lib.contact_sequence(gait_state, params.gait, dt, horizon=horizon)
+    x_ref = state_reference(x, command, dt)
+    hip_offsets = jnp.concatenate([model.hip_offsets, model.hip_offsets[-1:]], axis=0)
+    footholds = stepping.plan_footholds(
+        x_ref,
+        contact_flags,
+        foot_positions,
+        hip_offsets,
+        command.yaw_rate,
+        gait_lib.swing_duration(params.gait),
+        params.step_scale,
+        heightmap,
+        params.footholds,
+        search_radius=search_radius,
+    )
+    stage = make_stage_data(
+        x_ref,
+        footholds.positions,
+        contact_flags,
+        model=model,
+        u_ref=force_reference(contact_flags, model.mass, model.gravity),
+        contact_normals=footholds.normals,
+        friction_coefficient=jnp.broadcast_to(params.friction_coefficient, (horizon, NUM_FEET)),
+        force_min=params.force_min,
+        force_max=params.force_max,
+        hip_to_foot_ref=jnp.broadcast_to(params.hip_to_foot_ref, (horizon, NUM_FEET, 3)),
+    )
+    return stage, advance(gait_state, params)
+
+
+def advance(gait_state: GaitState, params: GeneratorParams) -> GaitState:
+    """Advance the gait counter by one control period (``params.control_period``)."""
+    return gait_lib.advance(gait_state, params.gait, params.control_period)
+
+
+__all__ = [
+    "Command",
+    "GeneratorParams",
+    "advance",
+    "generate",
+    "generator_params",
+    "make_command",
+    "state_reference",
+    "validate_params",
+]
