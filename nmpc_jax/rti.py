@@ -209,6 +209,7 @@ def rti_step(
     ocp: OCPData, state: RTIState, x0: Array, options: RTIOptions = RTIOptions()
 ) -> tuple[RTIState, RTIResult]:
     """prepare + feedback on an (already shifted) state."""
+    validate_state(x0, ocp.stage.x_ref.dtype)
     return feedback(prepare(ocp, state, options), x0, options)
 
 
