@@ -57,7 +57,7 @@ STANDING_JOINT_ANGLES = np.array(
 
 
 def _check_last_axis(name: str, value) -> None:
-    shape = jnp.shape(value)
+    shape = np.shape(value)
     if len(shape) < 1 or shape[-1] != 3:
         raise ValueError(f"{name} must have shape (..., 3), got {shape}.")
 
@@ -100,7 +100,10 @@ def forward_kinematics(joint_angles: Array, leg) -> Array:
 
 
 def foot_jacobian(joint_angles: Array, leg) -> Array:
-    """d(foot position) / d(joint angles), trunk frame  (..., 3) -> (..., 3, 3) (columns = joints)."""
+    """d(foot position) / d(joint angles), trunk frame.
+
+    joint_angles (..., 3) -> (..., 3, 3), column j = derivative with respect to joint j
+    """
     _check_last_axis("joint_angles", joint_angles)
     _check_leg(leg)
     q = jnp.asarray(joint_angles)
@@ -114,7 +117,7 @@ def foot_jacobian(joint_angles: Array, leg) -> Array:
     dx1, dz1 = -l1 * c1 - l2 * c12, l1 * s1 + l2 * s12
     dx2, dz2 = -l2 * c12, l2 * s12
     zero = jnp.zeros_like(x)
-    col_haa = haa_sign * jnp.stack([zero, -ct * z, -st * z], axis=-1)
+    col_haa = haa_sign[..., None] * jnp.stack([zero, -ct * z, -st * z], axis=-1)
     col_hfe = jnp.stack([dx1, -st * dz1, ct * dz1], axis=-1)
     col_kfe = jnp.stack([dx2, -st * dz2, ct * dz2], axis=-1)
     return jnp.stack([col_haa, col_hfe, col_kfe], axis=-1)
@@ -124,9 +127,11 @@ def inverse_kinematics(foot_position: Array, leg) -> Array:
     """Joint angles (HAA, HFE, KFE) of the "X" branch that put the foot centre at
     ``foot_position`` (relative to the HAA joint, trunk frame).
 
-    foot_position (..., 3) -> (..., 3).  Targets out of reach give the closest fully stretched or
-    folded knee (the knee cosine is clipped to [-1, 1]); joint limits are not applied (check with
-    ``within_limits``).
+    foot_position (..., 3) -> (..., 3).  The foot is taken to be below the HAA axis in the leg
+    plane (z' < 0; true whenever it is below the hip, since |HAA| < pi/2 within the limits);
+    postures folding the foot above that axis have a second HAA solution, pi away, that is not
+    returned.  Targets out of reach give the closest fully stretched or folded knee (the knee
+    cosine is clipped to [-1, 1]); joint limits are not applied (check with ``within_limits``).
     """
     _check_last_axis("foot_position", foot_position)
     _check_leg(leg)
@@ -145,7 +150,10 @@ def inverse_kinematics(foot_position: Array, leg) -> Array:
 
 
 def within_limits(joint_angles: Array, leg, tolerance=0.0) -> Array:
-    """Whether every joint is inside its URDF limits (widened by ``tolerance``)  (..., 3) -> (...)"""
+    """Whether every joint is inside its URDF limits, widened by ``tolerance``.
+
+    joint_angles (..., 3) -> bool (...)
+    """
     _check_last_axis("joint_angles", joint_angles)
     _check_leg(leg)
     q = jnp.asarray(joint_angles)

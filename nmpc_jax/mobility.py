@@ -72,7 +72,7 @@ PAPER_HIP_TO_FOOT = (0.0, 0.0, -0.55)
 PAPER_MOBILITY_FACTOR = 0.41
 # Search box for hip-to-foot vectors [m], containing the HyQ leg workspace below the hip.
 DEFAULT_BOUNDS = ((-0.5, 0.5), (-0.5, 0.5), (-0.8, -0.1))
-
+# Leg index of the right-front leg, the leg of Fig. 4 and 5.
 RF = 1
 
 
@@ -111,6 +111,7 @@ class MobilityMaximum(NamedTuple):
 
 
 def validate_reading(reading: MobilityReading) -> None:
+    """Raise ValueError unless every field of the reading is one of the listed options."""
     if not isinstance(reading, MobilityReading):
         raise ValueError(f"expected a MobilityReading, got {type(reading).__name__}.")
     for name, allowed in (("volume", VOLUMES), ("eccentricity", ECCENTRICITIES),
@@ -168,8 +169,9 @@ def mobility_ranges(
     validate_reading(reading)
     if reading.workspace == "search_box":
         points = _box_grid(DEFAULT_BOUNDS if bounds is None else bounds, resolution)
-        q = kinematics.inverse_kinematics(foot_from_haa(points, leg, reading.hip), leg)
-        inside = _reachable(q, foot_from_haa(points, leg, reading.hip), leg, reading)
+        foot = foot_from_haa(points, leg, reading.hip)
+        q = kinematics.inverse_kinematics(foot, leg)
+        inside = _reachable(q, foot, leg, reading)
     else:
         q = workspace_joint_grid(leg, reading.workspace, samples_per_joint)
         inside = jnp.ones(q.shape[0], bool)
@@ -225,8 +227,8 @@ def mobility_factor(
     of reach or (except for the ``"joint_circle"`` workspace) needs joints outside their limits.
     """
     validate_reading(reading)
-    if jnp.shape(hip_to_foot)[-1:] != (3,):
-        raise ValueError(f"hip_to_foot must have shape (..., 3), got {jnp.shape(hip_to_foot)}.")
+    if np.shape(hip_to_foot)[-1:] != (3,):
+        raise ValueError(f"hip_to_foot must have shape (..., 3), got {np.shape(hip_to_foot)}.")
     foot = foot_from_haa(hip_to_foot, leg, reading.hip)
     q = kinematics.inverse_kinematics(foot, leg)
     reachable = _reachable(q, foot, leg, reading)
@@ -261,8 +263,9 @@ def maximize_mobility(
     its singular values.  The maximisers therefore form arcs about the HAA axis (cut by the HAA
     limits, which contain the vertical plane y = 0); the search runs in that sagittal plane:
     a grid over the x and z ``bounds`` at ``resolution`` [m], then ``refinements`` times a grid 5x
-    finer over +-1 previous step around the best point (clipped to the bounds).  Grids are static (Python numbers); the
-    ranges default to ``mobility_ranges`` of the reading (for ``"search_box"`` over ``bounds``).
+    finer over +-1 previous step around the best point (clipped to the bounds).  Grids are static
+    (Python numbers); the ranges default to ``mobility_ranges`` of the reading (for
+    ``"search_box"`` over ``bounds``).
     """
     validate_reading(reading)
     if ranges is None:

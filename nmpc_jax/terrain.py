@@ -12,12 +12,12 @@ interpolation turns it into a ramp one cell wide between the two centres, so ``h
 continuous and ``normal`` is steeply tilted on that ramp.  For foothold selection the jump itself
 is what matters: a cell is an *edge cell* when its height differs from one of its 4 neighbours by
 more than ``edge_threshold``; both cells of a jump are edge cells.  ``Heightmap.edge_distance``
-stores, per cell, the exact Euclidean distance from its centre to the nearest edge-cell centre
+stores, per cell, the Euclidean distance from its centre to the nearest edge-cell centre
 (computed once when the map is built, by a separable squared-distance transform, exact up to
-``EDGE_DISTANCE_CAP_CELLS`` cells and capped there); ``edge_distance`` interpolates it bilinearly.  For a straight jump line the stored value is half a cell *less* than
-the distance from the centre to the jump line, so a foothold accepted with ``edge_distance >=
-margin`` is at least ``margin`` from the real edge (up to the small interpolation error near
-corners).
+``EDGE_DISTANCE_CAP_CELLS`` cells and capped there); ``edge_distance`` interpolates it
+bilinearly.  For a straight jump line the stored value is half a cell *less* than the distance
+from the centre to the jump line, so a foothold accepted with ``edge_distance >= margin`` is at
+least ``margin`` from the real edge (up to the small interpolation error near corners).
 
 All functions are pure JAX: heights, origin, resolution and box poses are traced (the grid shape
 is static), so a map can be rebuilt or modified inside ``jit`` and batched with ``vmap``.
@@ -38,7 +38,7 @@ from nmpc_jax.types import Array
 DEFAULT_RESOLUTION = 0.02
 DEFAULT_EDGE_THRESHOLD = 0.05
 # Edge distances are exact up to this many cells and capped beyond (far larger than any margin).
-EDGE_DISTANCE_CAP_CELLS = 32
+EDGE_DISTANCE_CAP_CELLS = 16
 # Section VIII-B1: pallets 1 m long, 0.13-0.17 m high, gaps 0.2-0.7 m.
 DEFAULT_PALLET_LENGTHS = (1.0, 1.0, 1.0, 1.0)
 DEFAULT_PALLET_HEIGHTS = (0.15, 0.13, 0.17, 0.14)
@@ -80,7 +80,7 @@ class Box(NamedTuple):
 
 
 def _check_heights(heights) -> None:
-    shape = jnp.shape(heights)
+    shape = np.shape(heights)
     if len(shape) != 2 or shape[0] < 2 or shape[1] < 2:
         raise ValueError(
             f"heights must be a 2-D grid (nx, ny) with nx, ny >= 2, got shape {shape}."
@@ -111,7 +111,7 @@ def edge_distance_field(heights: Array, resolution, threshold) -> Array:
 
     Separable squared-distance transform: the squared distance along x to the nearest edge cell
     of the same column (forward / backward running max / min of edge indices), then the minimum
-    over y offsets |o| <= cap of that plus o^2.  Cost O(nx ny cap), no loops at run time.
+    over y offsets |o| <= cap of that plus o^2.  Cost and memory O(nx ny cap).
 
     heights (nx, ny) -> (nx, ny)
     """
@@ -124,12 +124,10 @@ def edge_distance_field(heights: Array, resolution, threshold) -> Array:
     previous = jax.lax.cummax(jnp.where(mask, rows, -far), axis=0)
     following = jax.lax.cummin(jnp.where(mask, rows, far), axis=0, reverse=True)
     g = jnp.minimum(jnp.minimum(rows - previous, following - rows), cap) ** 2
+    offsets = np.arange(-cap, cap + 1)
     padded = jnp.pad(g, ((0, 0), (cap, cap)), constant_values=float(cap**2))
-    d = g
-    for offset in range(1, min(cap, ny - 1) + 1):
-        shifted_up = padded[:, cap + offset: cap + offset + ny]
-        shifted_down = padded[:, cap - offset: cap - offset + ny]
-        d = jnp.minimum(d, jnp.minimum(shifted_up, shifted_down) + float(offset**2))
+    shifted = padded[:, np.arange(ny)[:, None] + cap + offsets[None, :]]  # (nx, ny, 2 cap + 1)
+    d = jnp.min(shifted + jnp.asarray(offsets**2, dtype), axis=-1)
     return jnp.sqrt(jnp.minimum(d, float(cap**2))) * resolution
 
 
@@ -152,11 +150,11 @@ def make_heightmap(
     if not jnp.issubdtype(heights.dtype, jnp.floating):
         raise ValueError(f"heights must be floating point, got dtype {heights.dtype}.")
     dtype = heights.dtype
-    if jnp.shape(origin) != (2,):
-        raise ValueError(f"origin must have shape (2,), got {jnp.shape(origin)}.")
+    if np.shape(origin) != (2,):
+        raise ValueError(f"origin must have shape (2,), got {np.shape(origin)}.")
     for name, value in (("resolution", resolution), ("edge_threshold", edge_threshold)):
-        if jnp.shape(value) != ():
-            raise ValueError(f"{name} must be a scalar, got shape {jnp.shape(value)}.")
+        if np.shape(value) != ():
+            raise ValueError(f"{name} must be a scalar, got shape {np.shape(value)}.")
         v = _concrete(value)
         if v is not None and not (np.isfinite(v) and v > 0):
             raise ValueError(f"{name} must be positive and finite, got {v}.")
@@ -173,9 +171,9 @@ def make_heightmap(
 
 def with_heights(hm: Heightmap, heights: Array) -> Heightmap:
     """The same grid with new heights (same shape); the edge-distance field is recomputed."""
-    if jnp.shape(heights) != jnp.shape(hm.heights):
+    if np.shape(heights) != np.shape(hm.heights):
         raise ValueError(
-            f"heights must keep the grid shape {jnp.shape(hm.heights)}, got {jnp.shape(heights)}."
+            f"heights must keep the grid shape {np.shape(hm.heights)}, got {np.shape(heights)}."
         )
     heights = jnp.asarray(heights, hm.heights.dtype)
     return hm._replace(
@@ -197,7 +195,7 @@ def cell_centers(hm: Heightmap) -> Array:
 
 
 def _check_points(xy) -> None:
-    shape = jnp.shape(xy)
+    shape = np.shape(xy)
     if len(shape) < 1 or shape[-1] != 2:
         raise ValueError(f"query points must have shape (..., 2) (world x-y), got {shape}.")
 
@@ -304,9 +302,9 @@ def flat(
 
 def make_box(center, size, height, yaw=0.0, dtype=jnp.float64) -> Box:
     """Box with centre (2,), size (length, width) (2,), top height () and yaw ()."""
-    if jnp.shape(center) != (2,) or jnp.shape(size) != (2,):
+    if np.shape(center) != (2,) or np.shape(size) != (2,):
         raise ValueError(
-            f"box center and size must have shape (2,), got {jnp.shape(center)}, {jnp.shape(size)}."
+            f"box center and size must have shape (2,), got {np.shape(center)}, {np.shape(size)}."
         )
     s = _concrete(size)
     if s is not None and not np.all(s > 0):
@@ -352,8 +350,8 @@ def move_box(
     then the box is placed at ``center`` (2,) with ``yaw`` () (unchanged when None).
     Returns the new map and the moved box.
     """
-    if jnp.shape(center) != (2,):
-        raise ValueError(f"center must have shape (2,), got {jnp.shape(center)}.")
+    if np.shape(center) != (2,):
+        raise ValueError(f"center must have shape (2,), got {np.shape(center)}.")
     dtype = hm.heights.dtype
     moved = box._replace(
         center=jnp.asarray(center, dtype),

@@ -103,8 +103,8 @@ def validate_gait(params: GaitParams) -> None:
         ("duty_factors", params.duty_factors, (NUM_FEET,)),
         ("cycle_time", params.cycle_time, ()),
     ):
-        if jnp.shape(value) != shape:
-            raise ValueError(f"gait {name} must have shape {shape}, got {jnp.shape(value)}.")
+        if np.shape(value) != shape:
+            raise ValueError(f"gait {name} must have shape {shape}, got {np.shape(value)}.")
     if any(isinstance(v, jax.core.Tracer) for v in params):
         return
     o, d, tc = (np.asarray(v) for v in params)
@@ -149,8 +149,8 @@ def sample_phases(state: GaitState, params: GaitParams, dt, horizon: int) -> Arr
 
 def contact_sequence(state: GaitState, params: GaitParams, dt, *, horizon: int) -> Array:
     """Contact sequence delta (horizon, 4) of eq. (11) for the next samples, starting now."""
-    if jnp.ndim(dt) not in (0, 1) or (jnp.ndim(dt) == 1 and jnp.shape(dt) != (horizon,)):
-        raise ValueError(f"dt must be a scalar or have shape ({horizon},), got {jnp.shape(dt)}.")
+    if np.ndim(dt) not in (0, 1) or (np.ndim(dt) == 1 and np.shape(dt) != (horizon,)):
+        raise ValueError(f"dt must be a scalar or have shape ({horizon},), got {np.shape(dt)}.")
     validate_gait(params)
     return contact_flags(sample_phases(state, params, dt, horizon), params)
 
@@ -174,9 +174,9 @@ def synchronize(
                        touchdown, in which a mismatch counts as an early / late touchdown
     See the module docstring for the rules.
     """
-    if jnp.shape(measured_contacts) != (NUM_FEET,):
+    if np.shape(measured_contacts) != (NUM_FEET,):
         raise ValueError(
-            f"measured_contacts must have shape ({NUM_FEET},), got {jnp.shape(measured_contacts)}."
+            f"measured_contacts must have shape ({NUM_FEET},), got {np.shape(measured_contacts)}."
         )
     dtype = params.cycle_time.dtype
     contact = jnp.asarray(measured_contacts).astype(dtype) > 0.5

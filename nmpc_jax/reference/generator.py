@@ -144,8 +144,8 @@ def validate_params(params: GeneratorParams) -> None:
         "sync_window": (params.sync_window, ()),
     }
     for name, (value, shape) in shapes.items():
-        if jnp.shape(value) != shape:
-            raise ValueError(f"params.{name} must have shape {shape}, got {jnp.shape(value)}.")
+        if np.shape(value) != shape:
+            raise ValueError(f"params.{name} must have shape {shape}, got {np.shape(value)}.")
     checks = (
         ("friction_coefficient", params.friction_coefficient, lambda v: v > 0, "positive"),
         ("force_min", params.force_min, lambda v: v >= 0, "non-negative"),
@@ -188,9 +188,9 @@ def _validate_inputs(x, foot_positions, command, gait_state, heightmap, model, h
         ("model.dt", model.dt, (horizon,)),
         ("model.hip_offsets", model.hip_offsets, (horizon, NUM_FEET, 3)),
     ):
-        if jnp.shape(value) != shape:
+        if np.shape(value) != shape:
             hint = " (ModelData must be built for the same horizon)" if "model" in name else ""
-            raise ValueError(f"{name} must have shape {shape}, got {jnp.shape(value)}{hint}.")
+            raise ValueError(f"{name} must have shape {shape}, got {np.shape(value)}{hint}.")
 
 
 def state_reference(x: Array, command: Command, dt: Array) -> Array:
@@ -211,8 +211,8 @@ def state_reference(x: Array, command: Command, dt: Array) -> Array:
         yaw_rate = euler_rates_from_world_omega(euler, omega)[2]
         return (p_xy + dt_k * v_xy, yaw + dt_k * yaw_rate), (p_xy, yaw, v_xy)
 
-    last_dt = dt[-1:]
-    _, (p_xy, yaw, v_xy) = jax.lax.scan(euler_step, (x[0:2], x[8]), jnp.concatenate([dt, last_dt]))
+    # One scan step per sample 0..N; the step taken after sample N is not used.
+    _, (p_xy, yaw, v_xy) = jax.lax.scan(euler_step, (x[0:2], x[8]), jnp.concatenate([dt, dt[-1:]]))
     n1 = dt.shape[0] + 1
     zeros = jnp.zeros((n1,), dtype)
     return jnp.stack(

@@ -36,6 +36,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from nmpc_jax import terrain
 from nmpc_jax.terrain import Heightmap
@@ -70,6 +71,7 @@ class Footholds(NamedTuple):
 def foothold_params(
     margin=DEFAULT_EDGE_MARGIN, max_slope=DEFAULT_MAX_SLOPE, dtype=jnp.float64
 ) -> FootholdParams:
+    """FootholdParams with the defaults: 5 cm edge margin, 40 degree slope limit."""
     return FootholdParams(jnp.asarray(margin, dtype), jnp.asarray(max_slope, dtype))
 
 
@@ -116,8 +118,8 @@ def adapt_foothold(
     search_radius: static, window half-width in cells
     returns        Footholds with positions (..., 3) on the terrain surface
     """
-    if jnp.shape(nominal_xy)[-1:] != (2,):
-        raise ValueError(f"nominal_xy must have shape (..., 2), got {jnp.shape(nominal_xy)}.")
+    if np.shape(nominal_xy)[-1:] != (2,):
+        raise ValueError(f"nominal_xy must have shape (..., 2), got {np.shape(nominal_xy)}.")
     if not isinstance(search_radius, int) or search_radius < 0:
         raise ValueError(f"search_radius must be a non-negative int (cells), got {search_radius}.")
     nominal_xy = jnp.asarray(nominal_xy)
@@ -126,10 +128,10 @@ def adapt_foothold(
     candidates = nominal_xy[..., None, :] + heightmap.resolution * offsets  # (..., C, 2)
     clearance = terrain.edge_distance(heightmap, candidates)
     safe = (clearance >= params.margin) & (terrain.slope(heightmap, candidates) <= params.max_slope)
-    # Squared offsets are integers (cells^2); the clearance term lies in [0, 0.5) and only breaks
+    # Squared offsets are integers (cells^2); the clearance term lies in [0, 0.49] and only breaks
     # ties between candidates at the same distance.
     cap = terrain.EDGE_DISTANCE_CAP_CELLS * heightmap.resolution
-    cost = jnp.sum(offsets**2, axis=-1) - 0.5 * jnp.minimum(clearance, cap) / (cap * 1.000001)
+    cost = jnp.sum(offsets**2, axis=-1) - 0.49 * jnp.minimum(clearance, cap) / cap
     best = jnp.argmin(jnp.where(safe, cost, jnp.inf), axis=-1)
     any_safe = jnp.any(safe, axis=-1)
     chosen = jnp.take_along_axis(candidates, best[..., None, None], axis=-2)[..., 0, :]
@@ -193,10 +195,10 @@ def plan_footholds(
                     ``safe = True``
     """
     n = contact_flags.shape[0]
-    if jnp.shape(x_ref) != (n + 1, 12):
-        raise ValueError(f"x_ref must have shape ({n + 1}, 12), got {jnp.shape(x_ref)}.")
-    if jnp.shape(foot_positions) != (NUM_FEET, 3):
-        raise ValueError(f"foot_positions must have shape (4, 3), got {jnp.shape(foot_positions)}.")
+    if np.shape(x_ref) != (n + 1, 12):
+        raise ValueError(f"x_ref must have shape ({n + 1}, 12), got {np.shape(x_ref)}.")
+    if np.shape(foot_positions) != (NUM_FEET, 3):
+        raise ValueError(f"foot_positions must have shape (4, 3), got {np.shape(foot_positions)}.")
     hip_offsets = jnp.broadcast_to(hip_offsets, (n + 1, NUM_FEET, 3))
     yaw = x_ref[:, 8]
     c, s = jnp.cos(yaw)[:, None], jnp.sin(yaw)[:, None]

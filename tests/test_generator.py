@@ -1,0 +1,179 @@
+"""Reference generator (nmpc_jax.reference.generator): eq. (10) integrated independently in
+numpy, u_ref, the StageData contract with the OCP core, batching and input checks."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from nmpc_jax import ocp, terrain
+from nmpc_jax.reference import gait
+from nmpc_jax.reference.generator import (
+    Command,
+    advance,
+    generate,
+    generator_params,
+    make_command,
+)
+from nmpc_jax.robot import HYQ_HIP_OFFSETS, HYQ_MASS
+
+jax.config.update("jax_enable_x64", True)
+
+N, DT = 50, 0.04
+generate_jit = jax.jit(generate, static_argnames="horizon")
+
+
+@pytest.fixture(scope="module")
+def setup():
+    hm = terrain.flat(x_range=(-1.01, 3.01), y_range=(-1.51, 1.51), resolution=0.02)
+    model = ocp.make_model_data(horizon=N)
+    x = np.zeros(12)
+    x[0:3] = (0.2, -0.1, 0.56)
+    x[8] = 0.4
+    feet = x[:3] + np.concatenate([HYQ_HIP_OFFSETS[:, :2], np.zeros((4, 1))], -1)
+    feet[:, 2] = 0.0
+    return hm, model, jnp.asarray(x), jnp.asarray(feet)
+
+
+def euler_reference(x0, velocity, yaw_rate):
+    """Eq. (10): v_ref = R_z(psi) v_usr, explicit Euler for p and psi, in plain numpy."""
+    p, psi = np.array(x0[:2], float), float(x0[8])
+    ps, psis, vs = [], [], []
+    for _ in range(N + 1):
+        c, s = math.cos(psi), math.sin(psi)
+        v = np.array([c * velocity[0] - s * velocity[1], s * velocity[0] + c * velocity[1]])
+        ps.append(p.copy()), psis.append(psi), vs.append(v)
+        p, psi = p + DT * v, psi + DT * yaw_rate
+    return np.array(ps), np.array(psis), np.array(vs)
+
+
+def test_constant_command_integrates_exactly(setup):
+    hm, model, x, feet = setup
+    stage, _ = generate_jit(x, feet, make_command((0.25, 0.1), 0.0), gait.initial_state(0.3), hm,
+                            model, generator_params(), horizon=N)
+    x_ref = np.asarray(stage.x_ref)
+    t = DT * np.arange(N + 1)
+    c, s = math.cos(0.4), math.sin(0.4)
+    v_world = np.array([c * 0.25 - s * 0.1, s * 0.25 + c * 0.1])
+    np.testing.assert_allclose(x_ref[:, 0:2], np.asarray(x[:2]) + t[:, None] * v_world, atol=1e-12)
+    np.testing.assert_allclose(x_ref[:, 3:5], np.broadcast_to(v_world, (N + 1, 2)), atol=1e-12)
+    np.testing.assert_allclose(x_ref[:, 8], 0.4, atol=1e-12)
+    np.testing.assert_allclose(x_ref[:, 2], 0.56)  # current height (z is not tracked)
+    np.testing.assert_allclose(x_ref[:, [5, 6, 7, 9, 10, 11]], 0.0, atol=1e-15)
+
+
+def test_yaw_rate_rotates_yaw_and_velocity_together(setup):
+    hm, model, x, feet = setup
+    velocity, yaw_rate = (0.3, -0.05), 0.4
+    stage, _ = generate_jit(x, feet, make_command(velocity, yaw_rate), gait.initial_state(0.3), hm,
+                            model, generator_params(), horizon=N)
+    x_ref = np.asarray(stage.x_ref)
+    p, psi, v = euler_reference(np.asarray(x), velocity, yaw_rate)
+    np.testing.assert_allclose(x_ref[:, 0:2], p, atol=1e-12)
+    np.testing.assert_allclose(x_ref[:, 8], psi, atol=1e-12)
+    np.testing.assert_allclose(x_ref[:, 3:5], v, atol=1e-12)
+    np.testing.assert_allclose(x_ref[:, 11], yaw_rate)
+    # The velocity keeps its angle to the heading and its size.
+    heading = np.arctan2(x_ref[:, 4], x_ref[:, 3]) - x_ref[:, 8]
+    np.testing.assert_allclose(heading, math.atan2(velocity[1], velocity[0]), atol=1e-12)
+    # Explicit Euler stays within O(dt) of the exact circular arc of eq. (10).
+    psi0, speed = float(x[8]), math.hypot(*velocity)
+    rel = math.atan2(velocity[1], velocity[0])
+    t_end = N * DT
+    arc = np.asarray(x[:2]) + speed / yaw_rate * np.array(
+        [math.sin(psi0 + rel + yaw_rate * t_end) - math.sin(psi0 + rel),
+         -math.cos(psi0 + rel + yaw_rate * t_end) + math.cos(psi0 + rel)])
+    assert np.linalg.norm(x_ref[-1, 0:2] - arc) < speed * yaw_rate * DT * t_end
+
+
+def test_forces_contacts_and_ocp_defaults(setup):
+    hm, model, x, feet = setup
+    params = generator_params(gait.trot())
+    stage, next_state = generate_jit(x, feet, make_command((0.2, 0.0), 0.1),
+                                     gait.initial_state(0.1), hm, model, params, horizon=N)
+    delta = np.asarray(stage.contact_flags)
+    np.testing.assert_array_equal(
+        delta, gait.contact_sequence(gait.initial_state(0.1), gait.trot(), DT, horizon=N))
+    fz = np.asarray(stage.u_ref).reshape(N, 4, 3)
+    n_stance = delta.sum(-1)
+    np.testing.assert_allclose(fz[..., 2].sum(-1), HYQ_MASS * 9.81, rtol=1e-12)
+    np.testing.assert_allclose(fz[..., 2], delta * (HYQ_MASS * 9.81 / n_stance)[:, None],
+                               rtol=1e-12)
+    np.testing.assert_allclose(fz[..., :2], 0.0)
+    np.testing.assert_allclose(stage.friction_coefficient, 0.7)
+    np.testing.assert_allclose(stage.force_min, 0.0)
+    np.testing.assert_allclose(stage.force_max, 500.0)
+    np.testing.assert_allclose(stage.hip_to_foot_ref, np.broadcast_to([0, 0, -0.55], (N, 4, 3)))
+    np.testing.assert_allclose(stage.contact_normals[..., 2], 1.0)
+    np.testing.assert_allclose(stage.foot_positions[..., 2], 0.0, atol=1e-12)
+    np.testing.assert_allclose(next_state.phase, 0.1 + DT / float(gait.trot().cycle_time))
+    ocp.make_ocp(stage, model=model)  # the core accepts it (shapes, dtypes, values)
+
+
+def test_measured_contacts_resynchronise_the_counter(setup):
+    hm, model, x, feet = setup
+    # Walk, LF late in its swing (leg phase 0.12 of 0.15) but already in contact.
+    state = gait.GaitState(jnp.asarray(0.05 + 0.12))
+    params = generator_params()
+    stage, next_state = generate_jit(x, feet, make_command(), state, hm, model, params,
+                                     horizon=N, measured_contacts=jnp.ones(4))
+    assert float(stage.contact_flags[0, 0]) == 1.0
+    np.testing.assert_allclose(next_state.phase, 0.2 + DT / float(params.gait.cycle_time),
+                               atol=1e-5)
+    plain, _ = generate_jit(x, feet, make_command(), state, hm, model, params, horizon=N)
+    assert float(plain.contact_flags[0, 0]) == 0.0
+
+
+def test_vmap_over_robots_equals_loop_and_no_retrace(setup):
+    hm, model, x, feet = setup
+    params = generator_params()
+    xs = jnp.stack([x, x.at[0].add(0.5), x.at[8].set(-0.3)])
+    commands = Command(jnp.array([[0.1, 0.0], [0.2, 0.05], [0.0, 0.0]]),
+                       jnp.array([0.0, 0.2, -0.3]))
+    states = gait.GaitState(jnp.array([0.0, 0.4, 0.77]))
+    traces = []
+
+    def one(xi, c, s):
+        traces.append(1)
+        return generate(xi, feet, c, s, hm, model, params, horizon=N)
+
+    generate_batch = jax.jit(jax.vmap(one))
+    batched = generate_batch(xs, commands, states)
+    for k in range(3):
+        single = generate_jit(xs[k], feet, jax.tree.map(lambda a: a[k], commands),
+                              gait.GaitState(states.phase[k]), hm, model, params, horizon=N)
+        for got, want in zip(jax.tree.leaves(batched), jax.tree.leaves(single)):
+            np.testing.assert_allclose(got[k], want, atol=1e-12)
+    # New values, same shapes: no retrace.
+    generate_batch(xs + 0.1, commands._replace(yaw_rate=-commands.yaw_rate), states)
+    assert len(traces) == 1
+
+
+def test_advance_helper_moves_one_control_period():
+    params = generator_params(control_period=0.02)
+    state = advance(gait.initial_state(0.99), params)
+    np.testing.assert_allclose(state.phase, (0.99 + 0.02 / 2.0) % 1.0)
+
+
+def test_bad_input_raises_value_error(setup):
+    hm, model, x, feet = setup
+    params = generator_params()
+    command = make_command()
+    state = gait.initial_state()
+    with pytest.raises(ValueError, match=r"x must have shape \(12,\)"):
+        generate(x[:6], feet, command, state, hm, model, params, horizon=N)
+    with pytest.raises(ValueError, match="ModelData must be built for the same horizon"):
+        generate(x, feet, command, state, hm, model, params, horizon=20)
+    with pytest.raises(ValueError, match="command must be a Command"):
+        generate(x, feet, (0.1, 0.0), state, hm, model, params, horizon=N)
+    with pytest.raises(ValueError, match=r"command.velocity must have shape \(2,\)"):
+        generate(x, feet, Command(jnp.zeros(3), jnp.asarray(0.0)), state, hm, model, params,
+                 horizon=N)
+    with pytest.raises(ValueError, match="horizon must be a positive Python int"):
+        generate(x, feet, command, state, hm, model, params, horizon=50.0)
+    with pytest.raises(ValueError, match="friction_coefficient must be positive"):
+        generator_params(friction_coefficient=-0.1)
+    with pytest.raises(ValueError, match="heightmap must be a terrain.Heightmap"):
+        generate(x, feet, command, state, np.zeros((10, 10)), model, params, horizon=N)
