@@ -166,8 +166,8 @@ _STATUS_MESSAGES = {
 
 
 class SolverStats(NamedTuple):
-    """iterations, and the final scaled residuals: primal (dynamics and inequalities), dual
-    (stationarity) and complementarity (mean s * lambda)."""
+    """iterations, and the final residuals (max norms): primal (dynamics and inequalities), dual
+    (stationarity) and complementarity (largest s * lambda)."""
 
     iterations: Array
     primal_residual: Array

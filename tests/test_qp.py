@@ -20,11 +20,9 @@ from nmpc_jax.qp.types import OCPQP, QPIterate
 from nmpc_jax.types import Status
 from references import casadi_qp as cq
 
-# The IPM's complementarity test is on the mean of s * lam over all rows, so one row can end with
-# s * lam up to N nc times the tolerance, and a weakly active row (small lam) then keeps a slack
-# far from zero: at tolerance 1e-10 the error in x, u is ~1e-6 (test_default_tolerance_accuracy).
-# 1e-13 gives <= 4e-10 (x, u) and <= 8e-10 (pi, lam) on these problems.
-OPTIONS = IPMOptions(max_iterations=100, tolerance=1e-13)
+# Default tolerance (1e-10 relative, on the largest s * lam): the comparisons below hold at the
+# issue's 1e-8 with the solver's defaults; only the iteration cap is raised for cold starts.
+OPTIONS = IPMOptions(max_iterations=100)
 OPTIONS_F32 = IPMOptions(max_iterations=100, tolerance=1e-5)
 
 _solve = jax.jit(solve_qp, static_argnames=("options",))
@@ -82,11 +80,11 @@ def test_matches_dense_reference(size, active):
 
 
 def test_default_tolerance_accuracy():
-    """Default options (tolerance 1e-10 on float64): SUCCESS, and x, u within 1e-5 relative."""
+    """Default options (tolerance 1e-10 on float64): SUCCESS, and x, u within 1e-8 relative."""
     qp, (xs, us, _, _) = _case((8, 12, 12, 24), True)
     sol = jax.jit(solve_qp)(qp)
     assert int(sol.status) == Status.SUCCESS
-    assert _rel(sol.iterate.x, xs) <= 1e-5 and _rel(sol.iterate.u, us) <= 1e-5
+    assert _rel(sol.iterate.x, xs) <= 1e-8 and _rel(sol.iterate.u, us) <= 1e-8
 
 
 @pytest.mark.parametrize("size", [(5, 4, 2, 4), (8, 12, 12, 24)], ids=["small", "locomotion"])

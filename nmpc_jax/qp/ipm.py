@@ -189,7 +189,8 @@ def solve_qp(
         it = it._replace(pi=_costates(qp, it.x, it.u, it.lam, unroll))
         r_dyn, r_c, grads, stationarity = _residuals(qp, it)
         primal = jnp.maximum(jnp.max(jnp.abs(r_dyn)), jnp.max(jnp.abs(r_c)) if nc_total else 0.0)
-        mu = jnp.sum(it.s * it.lam) / max(nc_total, 1)
+        # Largest single s * lambda (not the mean), so every constraint meets the tolerance.
+        mu = jnp.max(it.s * it.lam) if nc_total else jnp.zeros((), dtype)
         return it, r_dyn, r_c, grads, SolverStats(
             iterations=jnp.zeros((), jnp.int32),
             primal_residual=primal.astype(dtype),
