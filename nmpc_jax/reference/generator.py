@@ -66,7 +66,7 @@ class GeneratorParams(NamedTuple):
     """Traced parameters of the reference generator (the stage sampling times are ``model.dt``).
 
     gait:                 GaitParams (offsets, duty factors, cycle time)
-    step_scale:           alpha of eq. (13)                                  ()
+    step_scale:           alpha of eq. (13), per leg                         (4,)
     footholds:            FootholdParams (edge margin, slope limit)
     friction_coefficient: mu of each foot                                    (4,)
     force_min:            lower bound of the normal force [N]                ()
@@ -94,7 +94,7 @@ def make_command(velocity=(0.0, 0.0), yaw_rate=0.0, dtype=jnp.float64) -> Comman
 def generator_params(
     gait: GaitParams | None = None,
     *,
-    step_scale=stepping.DEFAULT_STEP_SCALE,
+    step_scale=None,
     edge_margin=stepping.DEFAULT_EDGE_MARGIN,
     max_slope=stepping.DEFAULT_MAX_SLOPE,
     friction_coefficient=DEFAULT_FRICTION,
@@ -106,11 +106,17 @@ def generator_params(
     dtype=jnp.float64,
 ) -> GeneratorParams:
     """GeneratorParams with the paper's defaults (walk gait, mu = 0.7, 0 <= f_z <= 500 N,
-    p_hf^ref = (0, 0, -0.55) m, 25 Hz re-planning); see ``stepping`` for alpha and the limits."""
+    p_hf^ref = (0, 0, -0.55) m, 25 Hz re-planning); see ``stepping`` for the limits.
+
+    ``step_scale`` (alpha of (13), scalar or per leg) defaults to the neutral
+    ``stepping.neutral_step_scale(gait)``: alpha T_sw = T_stance / 2, so a stance phase is centred
+    on its hip when the robot moves at the commanded velocity."""
     gait = gait_lib.walk(dtype=dtype) if gait is None else gait
+    if step_scale is None:
+        step_scale = stepping.neutral_step_scale(gait)
     params = GeneratorParams(
         gait=jax.tree.map(lambda a: jnp.asarray(a, dtype), gait),
-        step_scale=jnp.asarray(step_scale, dtype),
+        step_scale=jnp.broadcast_to(jnp.asarray(step_scale, dtype), (NUM_FEET,)),
         footholds=stepping.foothold_params(edge_margin, max_slope, dtype),
         friction_coefficient=jnp.broadcast_to(jnp.asarray(friction_coefficient, dtype), (4,)),
         force_min=jnp.asarray(force_min, dtype),
@@ -133,7 +139,7 @@ def validate_params(params: GeneratorParams) -> None:
         raise ValueError(f"expected GeneratorParams, got {type(params).__name__}.")
     gait_lib.validate_gait(params.gait)
     shapes = {
-        "step_scale": (params.step_scale, ()),
+        "step_scale": (params.step_scale, (NUM_FEET,)),
         "footholds.margin": (params.footholds.margin, ()),
         "footholds.max_slope": (params.footholds.max_slope, ()),
         "friction_coefficient": (params.friction_coefficient, (NUM_FEET,)),
@@ -265,11 +271,19 @@ def generate(
     contact_flags = gait_lib.contact_sequence(gait_state, params.gait, dt, horizon=horizon)
     x_ref = state_reference(x, command, dt)
     hip_offsets = jnp.concatenate([model.hip_offsets, model.hip_offsets[-1:]], axis=0)
+    # Footholds are placed about the CoM: the hips' x-y centroid is moved onto it, so that the
+    # support polygon of a gait cycle is centred under the CoM and the equal-load force reference
+    # m g / n_stance is consistent with zero moment.  With the real hips (the CoM of HyQ lies a
+    # few cm ahead of their centroid) every stance would be biased backwards and the NMPC, which
+    # weighs force tracking against velocity tracking, settles at a slower speed than commanded.
+    stepping_hips = hip_offsets - jnp.concatenate(
+        [jnp.mean(hip_offsets[..., :2], axis=-2, keepdims=True),
+         jnp.zeros_like(hip_offsets[..., :1, 2:])], axis=-1)
     footholds = stepping.plan_footholds(
         x_ref,
         contact_flags,
         foot_positions,
-        hip_offsets,
+        stepping_hips,
         command.yaw_rate,
         gait_lib.swing_duration(params.gait),
         params.step_scale,

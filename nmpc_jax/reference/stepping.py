@@ -9,7 +9,8 @@ with h_j the hip (HAA) position of the reference base pose at sample j, v_j the 
 velocity (the user command rotated by the reference yaw), omega = (0, 0, omega_z^usr),
 p_bh,j = R_z(psi_j) C p_ch,i the hip offset from the CoM in the world frame (the CoM stands for
 the base centre of the paper), T_sw = (1 - D_i) T_c the default swing duration and alpha the
-empirical step scale.  alpha T_sw = D_i T_c / 2 would centre the stance on the hip.
+empirical step scale (per leg).  The default is the neutral ``neutral_step_scale``:
+alpha T_sw = D_i T_c / 2, which centres the stance phase on the hip at the commanded velocity.
 
 Footholds over the horizon (12).  A foot keeps its touchdown point from lift-off until the next
 lift-off: at a stance sample k the foot is where its current stance phase began (its measured
@@ -42,7 +43,6 @@ from nmpc_jax import terrain
 from nmpc_jax.terrain import Heightmap
 from nmpc_jax.types import NUM_FEET, Array
 
-DEFAULT_STEP_SCALE = 1.0
 DEFAULT_EDGE_MARGIN = 0.05
 # The 35-degree chimney walls of section VIII-B2 must stay admissible.
 DEFAULT_MAX_SLOPE = math.radians(40.0)
@@ -90,13 +90,21 @@ def touchdown_xy(
     yaw_rate:       omega_z^usr                                 () or (...)
     hip_lever_xy:   p_bh, hip relative to the base centre, world (..., 2)
     swing_duration: T_sw^d                                      () or (...)
-    step_scale:     alpha                                       ()
+    step_scale:     alpha                                       () or (4,) per leg
     returns         (..., 2)
     """
     yaw_rate = jnp.asarray(yaw_rate)[..., None]
     tangential = yaw_rate * jnp.stack([-hip_lever_xy[..., 1], hip_lever_xy[..., 0]], axis=-1)
-    scale = step_scale * jnp.asarray(swing_duration)[..., None]
+    scale = (step_scale * jnp.asarray(swing_duration))[..., None]
     return hip_xy + scale * (velocity_xy + tangential)
+
+
+def neutral_step_scale(gait) -> Array:
+    """alpha of (13) with alpha T_sw = T_stance / 2 for each leg: D / (2 (1 - D)), 0 for legs that
+    never swing (D = 1)  (4,)."""
+    duty = jnp.asarray(gait.duty_factors)
+    swing = 1.0 - duty
+    return jnp.where(swing > 0, duty / (2.0 * jnp.where(swing > 0, swing, 1.0)), 0.0)
 
 
 def _candidate_offsets(search_radius: int, dtype) -> Array:
@@ -189,7 +197,7 @@ def plan_footholds(
     hip_offsets:    C p_ch, hip (HAA) offsets from the CoM, CoM frame     (4, 3) or (N + 1, 4, 3)
     yaw_rate:       omega_z^usr                                           ()
     swing_duration: T_sw^d per leg                                        (4,)
-    step_scale:     alpha                                                 ()
+    step_scale:     alpha, per leg                                        (4,) or ()
     returns         Footholds (N, 4, ...); feet in a stance phase that is already in progress
                     keep their measured position, with the terrain normal below them and
                     ``safe = True``
@@ -226,7 +234,7 @@ __all__ = [
     "DEFAULT_EDGE_MARGIN",
     "DEFAULT_MAX_SLOPE",
     "DEFAULT_SEARCH_RADIUS",
-    "DEFAULT_STEP_SCALE",
+    "neutral_step_scale",
     "FootholdParams",
     "Footholds",
     "adapt_foothold",
