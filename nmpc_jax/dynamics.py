@@ -9,6 +9,15 @@ from nmpc_jax.rotations import euler_rates_from_body_omega, rotation_matrix
 from nmpc_jax.types import Array, RobotParams
 
 
+def inverse_3x3(m: Array) -> Array:
+    """Closed-form inverse of a 3x3 matrix (adjugate / determinant): a handful of fused
+    element-wise operations instead of a LAPACK call per stage and tangent."""
+    cof = jnp.stack(
+        [jnp.cross(m[1], m[2]), jnp.cross(m[2], m[0]), jnp.cross(m[0], m[1])], axis=-1
+    )
+    return cof / jnp.dot(m[0], cof[:, 0])
+
+
 def srbd_dynamics(
     x: Array, u: Array, foot_positions: Array, contact_flags: Array, params: RobotParams
 ) -> Array:
@@ -31,6 +40,6 @@ def srbd_dynamics(
         forces_body = forces @ rot
         torque = jnp.sum(jnp.cross(lever_body, forces_body), axis=0)
         inertia_omega = params.inertia @ omega
-        omega_dot = jnp.linalg.solve(params.inertia, torque - jnp.cross(omega, inertia_omega))
+        omega_dot = inverse_3x3(params.inertia) @ (torque - jnp.cross(omega, inertia_omega))
         euler_dot = euler_rates_from_body_omega(euler, omega)
         return jnp.concatenate([v, v_dot, euler_dot, omega_dot])

@@ -18,6 +18,7 @@ No dense N (nx + nu) KKT matrix is ever formed.
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -74,48 +75,70 @@ def _mtv(m: Array, v: Array) -> Array:
     return jnp.einsum("kji,kj->ki", m, v)
 
 
-def _condensed_hessian(qp: OCPQP, sigma: Array):
-    """H~ = H + G^T Sigma G blocks: (Q~ (N+1), S~, R~)."""
-    sc = sigma[..., None] * qp.C
-    sd = sigma[..., None] * qp.D
-    q_t = qp.Q.at[:-1].add(jnp.einsum("kci,kcj->kij", qp.C, sc))
-    s_t = qp.S + jnp.einsum("kci,kcj->kij", qp.D, sc)
-    r_t = qp.R + jnp.einsum("kci,kcj->kij", qp.D, sd)
-    return q_t, s_t, r_t
+class _Stacked(NamedTuple):
+    """The QP with stage blocks stacked over z_k = (x_k, u_k), built once per solve.
+
+    H (N, n, n), g (N, n), M = [A B] (N, nx, n), G = [C D] (N, nc, n), n = nx + nu."""
+
+    H: Array
+    g: Array
+    M: Array
+    G: Array
 
 
-def _costates(qp: OCPQP, x: Array, u: Array, lam: Array, unroll: int) -> Array:
+def _stack(qp: OCPQP) -> _Stacked:
+    return _Stacked(
+        H=riccati.stage_hessians(qp.Q, qp.S, qp.R),
+        g=jnp.concatenate([qp.q[:-1], qp.r], axis=-1),
+        M=riccati.stage_dynamics(qp.A, qp.B),
+        G=jnp.concatenate([qp.C, qp.D], axis=-1),
+    )
+
+
+def _stage_z(it: QPIterate) -> Array:
+    return jnp.concatenate([it.x[:-1], it.u], axis=-1)
+
+
+def _costates(qp: OCPQP, grad_x: Array, lam: Array, x_n: Array, unroll: int) -> Array:
     """Dynamics multipliers (N, nx) that satisfy the state rows of stationarity exactly:
-    pi_{N-1} = Q_N x_N + q_N,  pi_{k-1} = Q_k x_k + S_k^T u_k + q_k - C_k^T lam_k + A_k^T pi_k.
+    pi_{N-1} = Q_N x_N + q_N,  pi_{k-1} = (H z + g)_x,k - C_k^T lam_k + A_k^T pi_k.
 
     Recovering pi from the primal-dual iterate this way (instead of the Riccati costates
     P x + p, whose terms grow like lambda / s near an active state constraint) keeps the dual
     residual measurable to round-off at the end of the solve.
     """
-    grad_x = _mv(qp.Q[:-1], x[:-1]) + _mtv(qp.S, u) + qp.q[:-1] - _mtv(qp.C, lam)
-    pi_last = qp.Q[-1] @ x[-1] + qp.q[-1]
+    g_x = grad_x - _mtv(qp.C, lam)
+    pi_last = qp.Q[-1] @ x_n + qp.q[-1]
 
     def body(pi_k, stage):
         g_k, a_k = stage
         pi_prev = g_k + a_k.T @ pi_k
         return pi_prev, pi_prev
 
-    _, pis = jax.lax.scan(body, pi_last, (grad_x[1:], qp.A[1:]), reverse=True, unroll=unroll)
+    _, pis = jax.lax.scan(body, pi_last, (g_x[1:], qp.A[1:]), reverse=True, unroll=unroll)
     return jnp.concatenate([pis, pi_last[None]], axis=0)
 
 
-def _residuals(qp: OCPQP, it: QPIterate):
-    """Dynamics residual (N, nx), inequality residual r_c = G z + d - s (N, nc), the cost gradient
-    parts (H z + g) and the stationarity residual (its input rows; ``it.pi`` comes from
-    ``_costates``, which zeroes the state rows)."""
-    xk = it.x[:-1]
-    r_dyn = _mv(qp.A, xk) + _mv(qp.B, it.u) + qp.b - it.x[1:]
-    r_c = _mv(qp.C, xk) + _mv(qp.D, it.u) + qp.d - it.s
-    grad_x = _mv(qp.Q[:-1], xk) + _mtv(qp.S, it.u) + qp.q[:-1]
-    grad_u = _mv(qp.S, xk) + _mv(qp.R, it.u) + qp.r
+class _Measure(NamedTuple):
+    """Residuals of an iterate: r_dyn (N, nx), r_c = G z + d - s (N, nc), the cost gradient
+    H z + g (N, n) and Q_N x_N + q_N (nx,)."""
+
+    r_dyn: Array
+    r_c: Array
+    grad: Array
+    grad_n: Array
+
+
+def _measure(qp: OCPQP, st: _Stacked, it: QPIterate, unroll: int):
+    z = _stage_z(it)
+    nx = qp.x0.shape[0]
+    r_dyn = _mv(st.M, z) + qp.b - it.x[1:]
+    r_c = _mv(st.G, z) + qp.d - it.s
+    grad = _mv(st.H, z) + st.g
     grad_n = qp.Q[-1] @ it.x[-1] + qp.q[-1]
-    stat_u = grad_u + _mtv(qp.B, it.pi) - _mtv(qp.D, it.lam)
-    return r_dyn, r_c, (grad_x, grad_u, grad_n), jnp.max(jnp.abs(stat_u))
+    pi = _costates(qp, grad[:, :nx], it.lam, it.x[-1], unroll)
+    stat_u = grad[:, nx:] + _mtv(qp.B, pi) - _mtv(qp.D, it.lam)
+    return it._replace(pi=pi), _Measure(r_dyn, r_c, grad, grad_n), jnp.max(jnp.abs(stat_u))
 
 
 def _max_step(v: Array, dv: Array) -> Array:
@@ -178,6 +201,7 @@ def solve_qp(
     primal_scale, dual_scale = _scales(qp)
     nc_total = qp.d.size
     mu_scale = jnp.maximum(primal_scale, dual_scale)
+    st = _stack(qp)
 
     data_ok = _all_finite(qp) & (
         _all_finite(warm_start) if warm_start is not None else jnp.asarray(True)
@@ -186,16 +210,17 @@ def solve_qp(
     init = jax.tree.map(lambda a: jnp.where(data_ok, a, jnp.zeros_like(a)), init)
 
     def measure(it: QPIterate):
-        it = it._replace(pi=_costates(qp, it.x, it.u, it.lam, unroll))
-        r_dyn, r_c, grads, stationarity = _residuals(qp, it)
-        primal = jnp.maximum(jnp.max(jnp.abs(r_dyn)), jnp.max(jnp.abs(r_c)) if nc_total else 0.0)
+        it, res, stationarity = _measure(qp, st, it, unroll)
+        primal = jnp.max(jnp.abs(res.r_dyn))
+        if nc_total:
+            primal = jnp.maximum(primal, jnp.max(jnp.abs(res.r_c)))
         # Largest single s * lambda (not the mean), so every constraint meets the tolerance.
-        mu = jnp.max(it.s * it.lam) if nc_total else jnp.zeros((), dtype)
-        return it, r_dyn, r_c, grads, SolverStats(
+        comp = jnp.max(it.s * it.lam) if nc_total else jnp.zeros((), dtype)
+        return it, res, SolverStats(
             iterations=jnp.zeros((), jnp.int32),
             primal_residual=primal.astype(dtype),
             dual_residual=stationarity.astype(dtype),
-            complementarity=mu.astype(dtype),
+            complementarity=comp.astype(dtype),
         )
 
     def converged(stats: SolverStats) -> Array:
@@ -205,34 +230,41 @@ def solve_qp(
             & (stats.complementarity <= tol * mu_scale)
         )
 
-    def newton_gradient(it, r_c, grads, corr_mu):
-        """Gradient (q~, r~) of the condensed LQ step for the complementarity target corr_mu."""
-        grad_x, grad_u, grad_n = grads
-        w = (it.lam * r_c - corr_mu) / it.s
-        q_t = jnp.concatenate([grad_x + _mtv(qp.C, w), grad_n[None]], axis=0)
-        r_t = grad_u + _mtv(qp.D, w)
-        return q_t, r_t
+    def step_gradient(it, res: _Measure, target):
+        """Gradient of the condensed LQ step for the complementarity target s lam = target."""
+        w = (it.lam * res.r_c - target) / it.s
+        return res.grad + _mtv(st.G, w)
 
-    def finish_direction(it, dx, du, r_c, corr_mu):
-        ds = _mv(qp.C, dx[:-1]) + _mv(qp.D, du) + r_c
-        # lam ds + s dlam = -(s lam - corr_mu)  =>  dlam = (corr_mu - s lam - lam ds) / s
-        dlam = (corr_mu - it.s * it.lam - it.lam * ds) / it.s
+    def slack_step(it, dz, res: _Measure, target):
+        ds = _mv(st.G, dz) + res.r_c
+        # lam ds + s dlam = target - s lam
+        dlam = (target - it.s * it.lam - it.lam * ds) / it.s
         return ds, dlam
 
+    def direction(factor, it, res, target, first_vector=None):
+        vec = first_vector
+        if vec is None:
+            vec = riccati.solve_vector(
+                factor, step_gradient(it, res, target), res.grad_n, st.M, res.r_dyn, unroll
+            )
+        dx, du = riccati.forward(factor, vec, st.M, res.r_dyn, jnp.zeros_like(qp.x0), unroll)
+        dz = jnp.concatenate([dx[:-1], du], axis=-1)
+        ds, dlam = slack_step(it, dz, res, target)
+        return dx, du, ds, dlam
+
     def body(carry):
-        it, k, status, stats, _ = carry
-        r_dyn, r_c, grads = carry[4]
+        it, k, status, stats, res = carry
         sigma_barrier = it.lam / it.s
-        q_h, s_h, r_h = _condensed_hessian(qp, sigma_barrier)
+        h_tilde = st.H + jnp.einsum("kci,kc,kcj->kij", st.G, sigma_barrier, st.G)
         mu = jnp.sum(it.s * it.lam) / max(nc_total, 1)
 
-        # Predictor (affine scaling): target s lam = 0; factorisation fused with its vector pass.
+        # Predictor (affine scaling, target s lam = 0); the factorisation is fused with its
+        # vector pass.
         zero = jnp.zeros_like(it.s)
-        q_t, r_t = newton_gradient(it, r_c, grads, zero)
-        factor, vec = riccati.factorize(q_h, s_h, r_h, q_t, r_t, qp.A, qp.B, r_dyn, unroll)
-        dx0 = jnp.zeros_like(qp.x0)
-        dx, du, _ = riccati.forward(factor, vec, qp.A, qp.B, r_dyn, dx0, unroll)
-        ds_aff, dlam_aff = finish_direction(it, dx, du, r_c, zero)
+        factor, vec = riccati.factorize(
+            h_tilde, step_gradient(it, res, zero), qp.Q[-1], res.grad_n, st.M, res.r_dyn, unroll
+        )
+        _, _, ds_aff, dlam_aff = direction(factor, it, res, zero, vec)
         alpha_aff = jnp.minimum(_max_step(it.s, ds_aff), _max_step(it.lam, dlam_aff))
         mu_aff = jnp.sum((it.s + alpha_aff * ds_aff) * (it.lam + alpha_aff * dlam_aff)) / max(
             nc_total, 1
@@ -245,10 +277,7 @@ def solve_qp(
         # the solution, and the dual residual then stalls at that conditioning.
         mu_target = jnp.maximum(sigma * mu, 0.1 * tol * mu_scale)
         target = mu_target - ds_aff * dlam_aff
-        q_t, r_t = newton_gradient(it, r_c, grads, target)
-        vec = riccati.solve_vector(factor, q_t, r_t, qp.A, qp.B, r_dyn, unroll)
-        dx, du, _ = riccati.forward(factor, vec, qp.A, qp.B, r_dyn, dx0, unroll)
-        ds, dlam = finish_direction(it, dx, du, r_c, target)
+        dx, du, ds, dlam = direction(factor, it, res, target)
         alpha = jnp.minimum(1.0, tau * jnp.minimum(_max_step(it.s, ds), _max_step(it.lam, dlam)))
 
         new = QPIterate(
@@ -258,7 +287,7 @@ def solve_qp(
             lam=it.lam + alpha * dlam,
             s=it.s + alpha * ds,
         )
-        factor_ok = jnp.all(jnp.isfinite(factor.L))
+        factor_ok = jnp.all(jnp.isfinite(factor.L_inv))
         new_ok = _all_finite(new)
         diverged = (jnp.max(new.lam) > options.infeasibility_threshold * dual_scale) | (
             jnp.max(new.s) > options.infeasibility_threshold * primal_scale
@@ -271,7 +300,7 @@ def solve_qp(
         )
         keep_old = fail != _RUNNING
         it_next = jax.tree.map(lambda a, b: jnp.where(keep_old, a, b), it, new)
-        it_next, r_dyn_n, r_c_n, grads_n, new_stats = measure(it_next)
+        it_next, res_next, new_stats = measure(it_next)
         k_next = k + 1
         status_next = jnp.where(
             keep_old,
@@ -283,10 +312,9 @@ def solve_qp(
                           jnp.int32(_RUNNING)),
             ),
         )
-        return (it_next, k_next, status_next, new_stats._replace(iterations=k_next),
-                (r_dyn_n, r_c_n, grads_n))
+        return it_next, k_next, status_next, new_stats._replace(iterations=k_next), res_next
 
-    init, r_dyn0, r_c0, grads0, stats0 = measure(init)
+    init, res0, stats0 = measure(init)
     status0 = jnp.where(
         ~data_ok,
         jnp.int32(Status.NONFINITE),
@@ -295,7 +323,7 @@ def solve_qp(
     it, _, status, stats, _ = jax.lax.while_loop(
         lambda c: c[2] == _RUNNING,
         body,
-        (init, jnp.zeros((), jnp.int32), status0, stats0, (r_dyn0, r_c0, grads0)),
+        (init, jnp.zeros((), jnp.int32), status0, stats0, res0),
     )
     return QPSolution(iterate=it, status=status, stats=stats)
 

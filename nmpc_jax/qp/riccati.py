@@ -1,21 +1,24 @@
 """Riccati recursion for the equality-constrained LQ problem behind each interior-point step.
 
-Problem (one Newton system of the IPM, or an unconstrained OCP QP):
+Problem (one Newton system of the IPM, or an unconstrained OCP QP), with z_k = (x_k, u_k):
 
-  min  sum_k 1/2 [x;u]^T [[Q_k, S_k^T], [S_k, R_k]] [x;u] + q_k^T x + r_k^T u + 1/2 x_N^T Q_N x_N + q_N^T x_N
-  s.t. x_0 = x0,  x_{k+1} = A_k x_k + B_k u_k + b_k.
+  min  sum_k 1/2 z_k^T H_k z_k + h_k^T z_k + 1/2 x_N^T Q_N x_N + q_N^T x_N
+  s.t. x_0 = x0,  x_{k+1} = M_k z_k + b_k,   M_k = [A_k  B_k].
 
-With the cost-to-go V_k(x) = 1/2 x^T P_k x + p_k^T x the backward recursion is
+With the cost-to-go V_{k+1}(x) = 1/2 x^T P x + p^T x, the stage's value in (x, u) is
 
-  Quu = R + B^T P B,  Qux = S + B^T P A,  Qxx = Q + A^T P A,   (P = P_{k+1})
-  K = -Quu^{-1} Qux,  P_k = Qxx + Qux^T K,
-  qu = r + B^T (P b + p),  qx = q + A^T (P b + p),  k = -Quu^{-1} qu,  p_k = qx + K^T qu,
+  Z = H_k + M_k^T P M_k,   z = h_k + M_k^T (P b_k + p),
 
-and the forward pass is u_k = K_k x_k + k_k, x_{k+1} = A_k x_k + B_k u_k + b_k, with the dynamics
-multiplier (costate) pi_k = P_{k+1} x_{k+1} + p_{k+1}.
+and minimising over u gives the feedback u = K x + k with [K k] = -Z_uu^{-1} [Z_ux z_u] and
 
-The matrix part (P, chol(Quu), K) depends only on Q, S, R, A, B: ``factorize`` computes it once,
-``solve_vector`` reuses it for further right-hand sides (the IPM's predictor and corrector).
+  [P_k p_k] = [Z_xx z_x] - Y_x^T Y,   Y = L^{-1} [Z_ux z_u],   Z_uu = L L^T.
+
+The forward pass is u_k = K_k x_k + k_k, x_{k+1} = M_k (x_k, u_k) + b_k.
+
+The matrix part (P, L^{-1} with Z_uu = L L^T, K) depends only on H and M: ``factorize`` computes it once (and the
+first vector pass in the same sweep), ``solve_vector`` reuses it for further right-hand sides (the
+IPM's corrector) with matrix-vector products only.  Stacking [A B] and [Z_ux z_u] keeps the number
+of operations per stage small, which is what a sequential scan on a CPU pays for.
 """
 
 from __future__ import annotations
@@ -24,17 +27,17 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax.scipy.linalg import cho_solve
+from jax.scipy.linalg import solve_triangular
 
 from nmpc_jax.types import Array
 
 
 class RiccatiFactor(NamedTuple):
-    """P: (N + 1, nx, nx) cost-to-go Hessians; L: (N, nu, nu) Cholesky factors of Quu;
-    K: (N, nu, nx) feedback gains."""
+    """P: (N + 1, nx, nx) cost-to-go Hessians; L_inv: (N, nu, nu) inverses of the Cholesky
+    factors of the reduced input Hessians Z_uu = L L^T; K: (N, nu, nx) feedback gains."""
 
     P: Array
-    L: Array
+    L_inv: Array
     K: Array
 
 
@@ -49,87 +52,98 @@ def _symmetrize(m: Array) -> Array:
     return 0.5 * (m + m.T)
 
 
-def factorize(
-    Q: Array, S: Array, R: Array, q: Array, r: Array, A: Array, B: Array, b: Array,
-    unroll: int = 1,
-) -> tuple[RiccatiFactor, RiccatiVector]:
-    """Backward sweep: the factorisation and, fused into the same sweep, the first vector pass.
+def stage_dynamics(A: Array, B: Array) -> Array:
+    """M_k = [A_k B_k]  (N, nx, nx + nu)."""
+    return jnp.concatenate([A, B], axis=-1)
 
-    Q (N+1, nx, nx), S (N, nu, nx), R (N, nu, nu), q (N+1, nx), r (N, nu), A (N, nx, nx),
-    B (N, nx, nu), b (N, nx).  A non-positive-definite Quu gives NaN factors (check
+
+def factorize(
+    H: Array, h: Array, Q_N: Array, q_N: Array, M: Array, b: Array, unroll: int = 1
+) -> tuple[RiccatiFactor, RiccatiVector]:
+    """Backward sweep: the factorisation and, in the same sweep, the first vector pass.
+
+    H (N, n, n) stage Hessians of z = (x, u), h (N, n), Q_N (nx, nx), q_N (nx,), M (N, nx, n),
+    b (N, nx), with n = nx + nu.  A non-positive-definite Z_uu gives NaN factors (check
     ``jnp.isfinite``); nothing raises.
     """
+    nx = Q_N.shape[-1]
 
     def body(carry, stage):
         P, p = carry
-        Qk, Sk, Rk, qk, rk, Ak, Bk, bk = stage
-        PB = P @ Bk
-        Quu = _symmetrize(Rk + Bk.T @ PB)
-        Qux = Sk + PB.T @ Ak
-        L = jnp.linalg.cholesky(Quu)
-        K = -cho_solve((L, True), Qux)
-        w = P @ bk + p
-        qu = rk + Bk.T @ w
-        kff = -cho_solve((L, True), qu)
-        P_new = _symmetrize(Qk + Ak.T @ (P @ Ak) + Qux.T @ K)
-        p_new = qk + Ak.T @ w + K.T @ qu
-        return (P_new, p_new), (P_new, p_new, L, K, kff)
+        Hk, hk, Mk, bk = stage
+        Z = Hk + Mk.T @ (P @ Mk)
+        z = hk + Mk.T @ (P @ bk + p)
+        L = jnp.linalg.cholesky(_symmetrize(Z[nx:, nx:]))
+        L_inv = solve_triangular(L, jnp.eye(L.shape[0], dtype=Z.dtype), lower=True)
+        # Y = L^{-1} [Z_ux z_u];  [P p] = [Z_xx z_x] - Y_x^T Y keeps P a Schur complement in
+        # Gram form (symmetric, and positive semi-definite up to round-off).
+        Y = L_inv @ jnp.concatenate([Z[nx:, :nx], z[nx:, None]], axis=1)
+        update = jnp.concatenate([Z[:nx, :nx], z[:nx, None]], axis=1) - Y[:, :nx].T @ Y
+        gains = -L_inv.T @ Y
+        return (_symmetrize(update[:, :nx]), update[:, nx]), (
+            _symmetrize(update[:, :nx]), update[:, nx], L_inv, gains[:, :nx], gains[:, nx]
+        )
 
-    (_, _), (Ps, ps, Ls, Ks, ks) = jax.lax.scan(
-        body, (Q[-1], q[-1]), (Q[:-1], S, R, q[:-1], r, A, B, b), reverse=True, unroll=unroll
+    _, (Ps, ps, Linv, Ks, ks) = jax.lax.scan(
+        body, (Q_N, q_N), (H, h, M, b), reverse=True, unroll=unroll
     )
-    P_all = jnp.concatenate([Ps, Q[-1:]], axis=0)
-    p_all = jnp.concatenate([ps, q[-1:]], axis=0)
-    return RiccatiFactor(P_all, Ls, Ks), RiccatiVector(p_all, ks)
+    P_all = jnp.concatenate([Ps, Q_N[None]], axis=0)
+    p_all = jnp.concatenate([ps, q_N[None]], axis=0)
+    return RiccatiFactor(P_all, Linv, Ks), RiccatiVector(p_all, ks)
 
 
 def solve_vector(
-    factor: RiccatiFactor, q: Array, r: Array, A: Array, B: Array, b: Array, unroll: int = 1
+    factor: RiccatiFactor, h: Array, q_N: Array, M: Array, b: Array, unroll: int = 1
 ) -> RiccatiVector:
-    """Backward vector pass for a new right-hand side (q, r, b), reusing ``factor``."""
+    """Backward vector pass for a new right-hand side (h, q_N, b), reusing ``factor``."""
+    nx = q_N.shape[-1]
 
     def body(p, stage):
-        P, L, K, qk, rk, Ak, Bk, bk = stage
-        w = P @ bk + p
-        qu = rk + Bk.T @ w
-        kff = -cho_solve((L, True), qu)
-        p_new = qk + Ak.T @ w + K.T @ qu
-        return p_new, (p_new, kff)
+        P, L_inv, K, hk, Mk, bk = stage
+        z = hk + Mk.T @ (P @ bk + p)
+        p_new = z[:nx] + K.T @ z[nx:]
+        return p_new, (p_new, -L_inv.T @ (L_inv @ z[nx:]))
 
     _, (ps, ks) = jax.lax.scan(
-        body,
-        q[-1],
-        (factor.P[1:], factor.L, factor.K, q[:-1], r, A, B, b),
-        reverse=True,
-        unroll=unroll,
+        body, q_N, (factor.P[1:], factor.L_inv, factor.K, h, M, b), reverse=True, unroll=unroll
     )
-    return RiccatiVector(jnp.concatenate([ps, q[-1:]], axis=0), ks)
+    return RiccatiVector(jnp.concatenate([ps, q_N[None]], axis=0), ks)
 
 
 def forward(
-    factor: RiccatiFactor, vector: RiccatiVector, A: Array, B: Array, b: Array, x0: Array,
-    unroll: int = 1,
-) -> tuple[Array, Array, Array]:
-    """Forward pass from x0: states (N+1, nx), inputs (N, nu), dynamics multipliers (N, nx)."""
+    factor: RiccatiFactor, vector: RiccatiVector, M: Array, b: Array, x0: Array, unroll: int = 1
+) -> tuple[Array, Array]:
+    """Forward pass from x0: states (N + 1, nx) and inputs (N, nu)."""
 
     def body(x, stage):
-        K, kff, Ak, Bk, bk, P_next, p_next = stage
-        u = K @ x + kff
-        x_next = Ak @ x + Bk @ u + bk
-        pi = P_next @ x_next + p_next
-        return x_next, (x_next, u, pi)
+        K, k, Mk, bk = stage
+        u = K @ x + k
+        x_next = Mk @ jnp.concatenate([x, u]) + bk
+        return x_next, (x_next, u)
 
-    _, (xs, us, pis) = jax.lax.scan(
-        body, x0, (factor.K, vector.k, A, B, b, factor.P[1:], vector.p[1:]), unroll=unroll
-    )
-    return jnp.concatenate([x0[None], xs], axis=0), us, pis
+    _, (xs, us) = jax.lax.scan(body, x0, (factor.K, vector.k, M, b), unroll=unroll)
+    return jnp.concatenate([x0[None], xs], axis=0), us
+
+
+def costates(factor: RiccatiFactor, vector: RiccatiVector, xs: Array) -> Array:
+    """Dynamics multipliers of the LQ solution, pi_k = P_{k+1} x_{k+1} + p_{k+1}  (N, nx)."""
+    return jnp.einsum("kij,kj->ki", factor.P[1:], xs[1:]) + vector.p[1:]
+
+
+def stage_hessians(Q: Array, S: Array, R: Array) -> Array:
+    """H_k = [[Q_k, S_k^T], [S_k, R_k]] for k < N  (N, nx + nu, nx + nu)."""
+    top = jnp.concatenate([Q[: S.shape[0]], jnp.swapaxes(S, -1, -2)], axis=-1)
+    bottom = jnp.concatenate([S, R], axis=-1)
+    return jnp.concatenate([top, bottom], axis=-2)
 
 
 def solve_lq(
     Q: Array, S: Array, R: Array, q: Array, r: Array, A: Array, B: Array, b: Array, x0: Array,
     unroll: int = 1,
 ) -> tuple[Array, Array, Array, RiccatiFactor]:
-    """Solve the equality-constrained LQ problem: (xs, us, pis, factor)."""
-    factor, vector = factorize(Q, S, R, q, r, A, B, b, unroll)
-    xs, us, pis = forward(factor, vector, A, B, b, x0, unroll)
-    return xs, us, pis, factor
+    """Solve the equality-constrained LQ problem (OCPQP layout): (xs, us, pis, factor)."""
+    M = stage_dynamics(A, B)
+    h = jnp.concatenate([q[:-1], r], axis=-1)
+    factor, vector = factorize(stage_hessians(Q, S, R), h, Q[-1], q[-1], M, b, unroll)
+    xs, us = forward(factor, vector, M, b, x0, unroll)
+    return xs, us, costates(factor, vector, xs), factor
