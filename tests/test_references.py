@@ -1,4 +1,4 @@
-"""Checks of the independent references (tests/references) themselves.
+"""Checks of the independent references (nmpc_jax.peers.casadi_nlp, tests/references) themselves.
 
 The CasADi model is compared with the paper's definitions where they can be checked on their own
 (E' of (25) against R(Phi) of the ZYX sequence, the contact frame) and with nmpc_jax's model
@@ -16,9 +16,9 @@ import pytest
 import problems
 from nmpc_jax import ocp as nocp
 from nmpc_jax.dynamics import srbd_dynamics
+from nmpc_jax.peers import casadi_nlp as cn
 from nmpc_jax.rotations import contact_frame
 from nmpc_jax.types import Trajectory
-from references import casadi_nlp as cn
 from references import casadi_qp as cq
 
 

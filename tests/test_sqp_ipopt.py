@@ -21,7 +21,7 @@ import problems
 from nmpc_jax.ocp import objective
 from nmpc_jax.rti import RTIOptions, solve_sqp
 from nmpc_jax.types import Status, Trajectory
-from references.casadi_nlp import solve_ocp_ipopt
+from nmpc_jax.peers.casadi_nlp import solve_ocp_ipopt
 
 N_TEST = 24
 MAX_ITERATIONS = 50
