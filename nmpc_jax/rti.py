@@ -22,6 +22,7 @@ import jax.numpy as jnp
 from nmpc_jax import ocp as ocp_lib
 from nmpc_jax.integrators import Integrator
 from nmpc_jax.qp import IPMOptions, OCPQP, QPIterate, solve_qp
+from nmpc_jax.qp.ipm import default_tolerance
 from nmpc_jax.types import NC, NU, NX, Array, OCPData, SolverStats, Status, Trajectory
 from nmpc_jax.validation import validate_ocp, validate_state, validate_trajectory
 
@@ -32,12 +33,16 @@ class RTIOptions:
 
     integrator:        discretisation of (5) in the prediction model.
     newton_iterations: Newton steps of the implicit midpoint rule.
-    qp:                options of the interior-point QP solver.
+    qp:                options of the interior-point QP solver.  The RTI default tolerance 1e-6
+                       (raised to the float32 floor, see IPMOptions) is what a single QP per tick
+                       needs: in the SRBD closed loop it gives the same plans to 1e-5 as 1e-10
+                       with 2.5-3 instead of 4.5 IPM iterations.  ``solve_sqp`` solves its QPs to
+                       the dtype's default tolerance (or this one, if tighter).
     """
 
     integrator: Integrator = Integrator.IMPLICIT_MIDPOINT
     newton_iterations: int = 3
-    qp: IPMOptions = IPMOptions(max_iterations=25)
+    qp: IPMOptions = IPMOptions(max_iterations=25, tolerance=1e-6)
 
     def __post_init__(self):
         object.__setattr__(self, "integrator", Integrator(self.integrator))
@@ -234,7 +239,12 @@ def solve_sqp(
     tol = tolerance
     if tol is None:
         tol = 1e-10 if jnp.finfo(dtype).bits == 64 else 1e-4
-    qp_options = dataclasses.replace(options.qp, max_iterations=max(options.qp.max_iterations, 50))
+    qp_tol = default_tolerance(dtype)
+    if options.qp.tolerance is not None:
+        qp_tol = min(qp_tol, options.qp.tolerance)
+    qp_options = dataclasses.replace(
+        options.qp, max_iterations=max(options.qp.max_iterations, 50), tolerance=qp_tol
+    )
     inner = dataclasses.replace(options, qp=qp_options)
     guess = guess._replace(xs=guess.xs.at[0].set(x0))
     state = RTIState(trajectory=guess, qp_iterate=_zero_iterate(ocp.horizon, dtype))

@@ -36,7 +36,9 @@ class IPMOptions:
 
     max_iterations:         iteration cap (MAX_ITERATIONS status when reached).
     tolerance:              relative tolerance on the primal, dual and complementarity residuals;
-                            None picks 1e-10 for float64 and 1e-5 for float32.
+                            None picks 1e-10 for float64 and 1e-5 for float32.  A tolerance below
+                            what the dtype can reach (1e-14 for float64, 1e-6 for float32) is
+                            raised to that floor.
     fraction_to_boundary:   tau of the step length rule s + alpha ds >= (1 - tau) s.
     warm_start_floor:       slacks and multipliers of a warm start are raised to at least this
                             (relative to the problem scale) so the iterate is strictly interior.
@@ -65,6 +67,13 @@ class IPMOptions:
 
 def default_tolerance(dtype) -> float:
     return 1e-10 if jnp.finfo(dtype).bits == 64 else 1e-5
+
+
+def effective_tolerance(tolerance: float | None, dtype) -> float:
+    """The tolerance the IPM uses for ``dtype``: the default for None, else at least the floor."""
+    if tolerance is None:
+        return default_tolerance(dtype)
+    return max(tolerance, 1e-14 if jnp.finfo(dtype).bits == 64 else 1e-6)
 
 
 def _mv(m: Array, v: Array) -> Array:
@@ -195,7 +204,7 @@ def solve_qp(
     """
     _validate_qp(qp, warm_start)
     dtype = qp.q.dtype
-    tol = options.tolerance if options.tolerance is not None else default_tolerance(dtype)
+    tol = effective_tolerance(options.tolerance, dtype)
     tau = options.fraction_to_boundary
     unroll = options.unroll
     primal_scale, dual_scale = _scales(qp)
