@@ -1,0 +1,299 @@
+"""The HyQ MJCF (``assets/hyq.xml``) for MuJoCo C and MJX, and the SRBD parameters derived from it.
+
+Needs the ``[sim]`` extra (mujoco, mujoco-mjx).  The single-rigid-body parameters of the NMPC
+(paper section III-B, "inertia computed considering the robot in a default leg configuration",
+Fig. 3) are computed here from the MJCF at its "stand" keyframe, so the numbers of the URDF are
+typed once (in the XML):
+
+* mass: the total mass of the trunk subtree;
+* CoM offset: the whole-body CoM at the standing pose, in the trunk frame;
+* inertia: the composite inertia of all links about that CoM, in the trunk (= CoM) frame;
+* hip offsets: the HAA joint anchors from the CoM, in the trunk frame.
+
+State conversion: the SRBD state x = (p_c, v_c, Phi, C omega) of a MuJoCo state treats the CoM as
+the point fixed in the trunk at ``com_in_trunk`` (the SRBD assumption), so
+p_c = p_b + R c, v_c = v_b + R (C omega x c), with MuJoCo's free-joint convention (linear
+velocity of the trunk origin in the world frame, angular velocity in the trunk frame).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from nmpc_jax.kinematics import STANDING_JOINT_ANGLES
+from nmpc_jax.robot import GRAVITY, LEG_NAMES
+from nmpc_jax.types import Array, RobotParams
+
+ASSET_DIR = os.path.join(os.path.dirname(__file__), "assets")
+HYQ_XML = os.path.join(ASSET_DIR, "hyq.xml")
+SCENES = {"flat": os.path.join(ASSET_DIR, "scene_flat.xml"), "none": HYQ_XML}
+JOINT_NAMES = tuple(f"{leg}_{j}" for leg in LEG_NAMES for j in ("HAA", "HFE", "KFE"))
+STAND_KEYFRAME = "stand"
+
+
+def load_model(scene: str = "flat") -> mujoco.MjModel:
+    """MuJoCo C model of HyQ in ``scene`` ('flat': on a floor plane; 'none': the robot alone)."""
+    if scene not in SCENES:
+        raise ValueError(f"scene must be one of {sorted(SCENES)}, got {scene!r}.")
+    return mujoco.MjModel.from_xml_path(SCENES[scene])
+
+
+def add_boxes(
+    model_spec: mujoco.MjSpec, centers, half_sizes, yaws=None, friction: float = 1.0
+) -> mujoco.MjSpec:
+    """Add static terrain boxes (pallets, steps, chimney walls) to a spec of a scene.
+
+    centers (n, 3), half_sizes (n, 3) [m], yaws (n,) [rad] about world z.  Boxes collide with the
+    feet and trunk only (contype=0, conaffinity=1).  Compile with ``spec.compile()``.
+    """
+    centers = np.atleast_2d(np.asarray(centers, float))
+    half_sizes = np.atleast_2d(np.asarray(half_sizes, float))
+    if centers.shape[-1] != 3 or half_sizes.shape != centers.shape:
+        raise ValueError(
+            f"centers and half_sizes must both have shape (n, 3), got {centers.shape} and "
+            f"{half_sizes.shape}."
+        )
+    if np.any(half_sizes <= 0):
+        raise ValueError("half_sizes must be positive.")
+    yaws = np.zeros(len(centers)) if yaws is None else np.asarray(yaws, float).reshape(-1)
+    if yaws.shape != (len(centers),):
+        raise ValueError(f"yaws must have shape ({len(centers)},), got {yaws.shape}.")
+    for i, (c, h, yaw) in enumerate(zip(centers, half_sizes, yaws)):
+        model_spec.worldbody.add_geom(
+            name=f"box{i}", type=mujoco.mjtGeom.mjGEOM_BOX, pos=c, size=h,
+            quat=[np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)], contype=0, conaffinity=1,
+            condim=3, friction=[friction, 0.005, 0.0001], rgba=[0.6, 0.45, 0.3, 1.0],
+        )
+    return model_spec
+
+
+def scene_spec(scene: str = "flat") -> mujoco.MjSpec:
+    """Editable spec of a scene (e.g. for ``add_boxes``)."""
+    if scene not in SCENES:
+        raise ValueError(f"scene must be one of {sorted(SCENES)}, got {scene!r}.")
+    return mujoco.MjSpec.from_file(SCENES[scene])
+
+
+def put_model(mj_model: mujoco.MjModel):
+    """The MJX model (``mjx.put_model``) of a MuJoCo C model."""
+    from mujoco import mjx
+
+    return mjx.put_model(mj_model)
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelIndices:
+    """Static indices into a HyQ MjModel (Python ints / tuples: not traced, closure constants).
+
+    trunk_body:     body id of the trunk
+    foot_sites:     site ids of the foot centres, LF, RF, LH, RH          (4,)
+    foot_geoms:     geom ids of the foot spheres                           (4,)
+    foot_bodies:    body ids of the shanks carrying the feet               (4,)
+    haa_joints:     joint ids of the HAA joints                            (4,)
+    joint_qpos:     qpos addresses of the 12 leg joints (7..18)            (12,)
+    joint_dofs:     dof addresses of the 12 leg joints (6..17)             (12,)
+    """
+
+    trunk_body: int
+    foot_sites: tuple
+    foot_geoms: tuple
+    foot_bodies: tuple
+    haa_joints: tuple
+    joint_qpos: tuple
+    joint_dofs: tuple
+
+
+def model_indices(mj_model: mujoco.MjModel) -> ModelIndices:
+    def oid(kind, name):
+        i = mujoco.mj_name2id(mj_model, kind, name)
+        if i < 0:
+            raise ValueError(f"the model has no {kind.name} named {name!r}; is it hyq.xml?")
+        return int(i)
+
+    obj = mujoco.mjtObj
+    joints = [oid(obj.mjOBJ_JOINT, n) for n in JOINT_NAMES]
+    return ModelIndices(
+        trunk_body=oid(obj.mjOBJ_BODY, "trunk"),
+        foot_sites=tuple(oid(obj.mjOBJ_SITE, f"{leg}_foot") for leg in LEG_NAMES),
+        foot_geoms=tuple(oid(obj.mjOBJ_GEOM, f"{leg}_foot") for leg in LEG_NAMES),
+        foot_bodies=tuple(oid(obj.mjOBJ_BODY, f"{leg}_shank") for leg in LEG_NAMES),
+        haa_joints=tuple(oid(obj.mjOBJ_JOINT, f"{leg}_HAA") for leg in LEG_NAMES),
+        joint_qpos=tuple(int(mj_model.jnt_qposadr[j]) for j in joints),
+        joint_dofs=tuple(int(mj_model.jnt_dofadr[j]) for j in joints),
+    )
+
+
+def standing_data(mj_model: mujoco.MjModel) -> mujoco.MjData:
+    """MjData at the "stand" keyframe, after ``mj_forward``."""
+    key = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_KEY, STAND_KEYFRAME)
+    if key < 0:
+        raise ValueError(f"the model has no keyframe {STAND_KEYFRAME!r}.")
+    data = mujoco.MjData(mj_model)
+    mujoco.mj_resetDataKeyframe(mj_model, data, key)
+    mujoco.mj_forward(mj_model, data)
+    return data
+
+
+class SRBDParameters(NamedTuple):
+    """SRBD parameters of the MJCF at the standing pose.
+
+    robot:        RobotParams (mass, inertia about the CoM in the CoM frame, hip offsets from the
+                  CoM in the CoM frame, gravity) for ``nmpc_jax.ocp.make_model_data``
+    com_in_trunk: whole-body CoM in the trunk frame                               (3,)
+    haa_in_trunk: HAA joint anchors in the trunk frame, LF, RF, LH, RH            (4, 3)
+    """
+
+    robot: RobotParams
+    com_in_trunk: Array
+    haa_in_trunk: Array
+
+
+def srbd_parameters(mj_model: mujoco.MjModel | None = None, dtype=jnp.float64) -> SRBDParameters:
+    """Mass, CoM, composite inertia and hip offsets of the MJCF in its "stand" keyframe.
+
+    The standing joint angles of the keyframe must equal ``kinematics.STANDING_JOINT_ANGLES``
+    (the default configuration of Fig. 3).  The trunk orientation does not matter: everything is
+    expressed in the trunk frame.
+    """
+    mj_model = load_model("none") if mj_model is None else mj_model
+    idx = model_indices(mj_model)
+    data = standing_data(mj_model)
+    q_legs = data.qpos[list(idx.joint_qpos)].reshape(4, 3)
+    if not np.allclose(q_legs, STANDING_JOINT_ANGLES):
+        raise ValueError(
+            f"the 'stand' keyframe has leg angles {q_legs.tolist()}, expected "
+            f"kinematics.STANDING_JOINT_ANGLES {STANDING_JOINT_ANGLES.tolist()}."
+        )
+    trunk = idx.trunk_body
+    bodies = [b for b in range(mj_model.nbody) if _in_subtree(mj_model, b, trunk)]
+    mass = float(mj_model.body_subtreemass[trunk])
+    com_world = data.subtree_com[trunk].copy()
+    rot_trunk = data.xmat[trunk].reshape(3, 3)
+    pos_trunk = data.xpos[trunk]
+    inertia_world = np.zeros((3, 3))
+    for b in bodies:
+        m_b = mj_model.body_mass[b]
+        rot_b = data.ximat[b].reshape(3, 3)
+        r = data.xipos[b] - com_world
+        # Body inertia about its own CoM (principal axes ximat), shifted to the whole-body CoM.
+        inertia_world += rot_b @ np.diag(mj_model.body_inertia[b]) @ rot_b.T
+        inertia_world += m_b * (np.dot(r, r) * np.eye(3) - np.outer(r, r))
+    inertia = rot_trunk.T @ inertia_world @ rot_trunk
+    com_in_trunk = rot_trunk.T @ (com_world - pos_trunk)
+    haa_world = np.stack([data.xanchor[j] for j in idx.haa_joints])
+    haa_in_trunk = (haa_world - pos_trunk) @ rot_trunk
+    robot = RobotParams(
+        mass=jnp.asarray(mass, dtype),
+        inertia=jnp.asarray(0.5 * (inertia + inertia.T), dtype),
+        hip_offsets=jnp.asarray(haa_in_trunk - com_in_trunk, dtype),
+        gravity=jnp.asarray(mj_model.opt.gravity if mj_model.opt.gravity.any() else GRAVITY, dtype),
+    )
+    return SRBDParameters(
+        robot=robot,
+        com_in_trunk=jnp.asarray(com_in_trunk, dtype),
+        haa_in_trunk=jnp.asarray(haa_in_trunk, dtype),
+    )
+
+
+def _in_subtree(mj_model: mujoco.MjModel, body: int, root: int) -> bool:
+    while body > 0:
+        if body == root:
+            return True
+        body = int(mj_model.body_parentid[body])
+    return body == root
+
+
+def quaternion_to_matrix(quat: Array) -> Array:
+    """Rotation matrix of a unit quaternion (w, x, y, z) (MuJoCo order).  (..., 4) -> (..., 3, 3)"""
+    w, x, y, z = quat[..., 0], quat[..., 1], quat[..., 2], quat[..., 3]
+    rows = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ]
+    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def matrix_to_euler(rot: Array) -> Array:
+    """ZYX Euler angles (roll, pitch, yaw) of R = Rz(yaw) Ry(pitch) Rx(roll)  (..., 3, 3) -> (..., 3).
+
+    Inverse of ``rotations.rotation_matrix`` for |pitch| < pi/2.
+    """
+    roll = jnp.arctan2(rot[..., 2, 1], rot[..., 2, 2])
+    pitch = jnp.arcsin(jnp.clip(-rot[..., 2, 0], -1.0, 1.0))
+    yaw = jnp.arctan2(rot[..., 1, 0], rot[..., 0, 0])
+    return jnp.stack([roll, pitch, yaw], axis=-1)
+
+
+class BaseState(NamedTuple):
+    """Trunk state from a MuJoCo state.
+
+    position:      trunk origin, world                     (3,)
+    rotation:      trunk to world rotation R_b             (3, 3)
+    velocity:      trunk origin velocity, world            (3,)
+    omega_body:    angular velocity, trunk frame           (3,)
+    """
+
+    position: Array
+    rotation: Array
+    velocity: Array
+    omega_body: Array
+
+
+def base_state(qpos: Array, qvel: Array) -> BaseState:
+    """Trunk pose and twist from MuJoCo's free joint: qpos (nq,), qvel (nv,)."""
+    return BaseState(
+        position=qpos[0:3],
+        rotation=quaternion_to_matrix(qpos[3:7]),
+        velocity=qvel[0:3],
+        omega_body=qvel[3:6],
+    )
+
+
+def srbd_state(qpos: Array, qvel: Array, com_in_trunk: Array) -> Array:
+    """SRBD state x = (p_c, v_c, Phi, C omega) (12,) of a MuJoCo state (see the module docstring).
+
+    qpos (nq,), qvel (nv,), com_in_trunk (3,).
+    """
+    base = base_state(qpos, qvel)
+    offset_world = base.rotation @ com_in_trunk
+    p_c = base.position + offset_world
+    v_c = base.velocity + base.rotation @ jnp.cross(base.omega_body, com_in_trunk)
+    euler = matrix_to_euler(base.rotation)
+    return jnp.concatenate([p_c, v_c, euler, base.omega_body])
+
+
+def leg_joints(vector: Array, indices: ModelIndices, kind: str = "qpos") -> Array:
+    """The 12 leg-joint entries of a qpos-like (kind='qpos') or qvel-like (kind='dof') vector."""
+    if kind not in ("qpos", "dof"):
+        raise ValueError(f"kind must be 'qpos' or 'dof', got {kind!r}.")
+    adr = indices.joint_qpos if kind == "qpos" else indices.joint_dofs
+    return vector[jnp.asarray(adr)]
+
+
+__all__ = [
+    "ASSET_DIR",
+    "BaseState",
+    "HYQ_XML",
+    "JOINT_NAMES",
+    "ModelIndices",
+    "SRBDParameters",
+    "add_boxes",
+    "base_state",
+    "leg_joints",
+    "load_model",
+    "matrix_to_euler",
+    "model_indices",
+    "put_model",
+    "quaternion_to_matrix",
+    "scene_spec",
+    "srbd_parameters",
+    "srbd_state",
+    "standing_data",
+]
