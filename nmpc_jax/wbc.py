@@ -1,0 +1,449 @@
+"""Whole-body controller (paper section VI, Fig. 2): WBC interface, feed-forward and feedback
+wrenches (14)-(15), GRF projection QP (16)-(17), torque mapping (18), swing trajectories (19),
+leg inverse kinematics and the joint-space PD.
+
+Frames: unless named otherwise every vector is in the world frame W (z up).  Wrenches
+W = (force, torque) are about the CoM, in W.  SRBD states x = (p_c, v_c, Phi, C omega) as in
+``nmpc_jax.types``; the angular part of (15) is expressed in W: with R_b, R_d the actual and
+desired trunk rotations, the orientation error e(R_b^T R_d) (trunk frame) becomes
+R_b e(R_b^T R_d), and the angular velocities are R_d C omega_d and R_b C omega.
+
+Rates (designed for one ``lax.scan`` at 1 kHz): ``wbc_update`` is the 250 Hz part (plan
+re-sampling, wrenches, QP, torque mapping, IK) and returns a ``WBCCommand`` pytree to hold in
+the scan carry; ``total_torque`` is the 1 kHz part (joint PD around that command).  Every
+function is pure and vmappable; the MJX model and the ``ModelIndices`` are closure constants /
+static, everything else is traced.  The library never jits.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+from nmpc_jax import kinematics
+from nmpc_jax.model import BaseState, ModelIndices, SRBDParameters, base_state, srbd_state
+from nmpc_jax.ocp import DEFAULT_FORCE_MAX, DEFAULT_FORCE_MIN, DEFAULT_FRICTION, constraint_matrices
+from nmpc_jax.qp.dense import DenseIPMOptions, DenseQP, DenseQPSolution, solve_dense_qp
+from nmpc_jax.rotations import rotation_matrix, rotation_vector, skew
+from nmpc_jax.types import NUM_FEET, NX, Array, StageData
+
+# Paper section VIII-A.
+DEFAULT_STIFFNESS = (1500.0, 1500.0, 1500.0, 100.0, 100.0, 100.0)  # K of (15)
+DEFAULT_DAMPING = (1000.0, 1000.0, 1000.0, 50.0, 50.0, 50.0)  # D of (15)
+DEFAULT_WRENCH_WEIGHT = (5.0, 5.0, 10.0, 10.0, 10.0, 10.0)  # S of (17)
+DEFAULT_FORCE_WEIGHT = 1000.0  # T = 1000 I of (17)
+# Not given in the paper (our choices): swing apex height H_sw of (19) and the gains of the
+# "low-impedance" joint-space PD (section VI-E); HyQ's 150 Nm torque limit (URDF).
+DEFAULT_SWING_HEIGHT = 0.1
+DEFAULT_JOINT_STIFFNESS = 200.0
+DEFAULT_JOINT_DAMPING = 10.0
+DEFAULT_TORQUE_LIMIT = 150.0
+
+
+class WBCParams(NamedTuple):
+    """Gains and limits of the WBC (all traced).
+
+    stiffness:            K diagonal of (15), (linear, angular)                    (6,)
+    damping:              D diagonal of (15)                                       (6,)
+    wrench_weight:        S diagonal of (17)                                       (6,)
+    force_weight:         T diagonal of (17)                                       (12,)
+    friction_coefficient: mu of the QP's friction pyramids (17b), per foot         (4,)
+    force_min:            lower bound of the normal force (contact frame)          (4,)
+    force_max:            upper bound of the normal force                          (4,)
+    swing_height:         H_sw of (19)                                             ()
+    joint_stiffness:      joint PD proportional gains [Nm/rad]                     (12,)
+    joint_damping:        joint PD derivative gains [Nm s/rad]                     (12,)
+    torque_limit:         symmetric joint torque limit [Nm]                        (12,)
+    """
+
+    stiffness: Array
+    damping: Array
+    wrench_weight: Array
+    force_weight: Array
+    friction_coefficient: Array
+    force_min: Array
+    force_max: Array
+    swing_height: Array
+    joint_stiffness: Array
+    joint_damping: Array
+    torque_limit: Array
+
+
+def default_params(dtype=jnp.float64) -> WBCParams:
+    """Paper defaults (VIII-A; Table 1 for mu and the normal-force bounds), see the constants."""
+    a = lambda v, shape=None: (  # noqa: E731
+        jnp.broadcast_to(jnp.asarray(v, dtype), shape) if shape else jnp.asarray(v, dtype)
+    )
+    return WBCParams(
+        stiffness=a(DEFAULT_STIFFNESS),
+        damping=a(DEFAULT_DAMPING),
+        wrench_weight=a(DEFAULT_WRENCH_WEIGHT),
+        force_weight=a(DEFAULT_FORCE_WEIGHT, (3 * NUM_FEET,)),
+        friction_coefficient=a(DEFAULT_FRICTION, (NUM_FEET,)),
+        force_min=a(DEFAULT_FORCE_MIN, (NUM_FEET,)),
+        force_max=a(DEFAULT_FORCE_MAX, (NUM_FEET,)),
+        swing_height=a(DEFAULT_SWING_HEIGHT),
+        joint_stiffness=a(DEFAULT_JOINT_STIFFNESS, (3 * NUM_FEET,)),
+        joint_damping=a(DEFAULT_JOINT_DAMPING, (3 * NUM_FEET,)),
+        torque_limit=a(DEFAULT_TORQUE_LIMIT, (3 * NUM_FEET,)),
+    )
+
+
+# --- (a) WBC interface (section VI-A) -----------------------------------------------------------
+
+
+class PlanSample(NamedTuple):
+    """The plan re-sampled at one instant.
+
+    state:  x^d, linear interpolation of the planned states            (12,)
+    forces: u^d, zero-order hold of the planned forces                 (12,)
+    stage:  index k of the control interval containing t               () int
+    """
+
+    state: Array
+    forces: Array
+    stage: Array
+
+
+def sample_plan(xs: Array, us: Array, dt: Array, t: Array) -> PlanSample:
+    """x^d(t), u^d(t) from an NMPC plan (section VI-A).
+
+    xs (N+1, 12), us (N, 12), dt: T_s, scalar or per interval (N,), t: time since the plan's
+    first state ().  Stage k spans [t_k, t_k + dt_k) with t_0 = 0; t is clipped to [0, t_N].
+    """
+    xs, us = jnp.asarray(xs), jnp.asarray(us)
+    if xs.ndim != 2 or xs.shape[1] != NX or us.shape != (xs.shape[0] - 1, xs.shape[1]):
+        raise ValueError(
+            f"xs must have shape (N+1, {NX}) and us (N, {NX}), got {xs.shape} and {us.shape}."
+        )
+    n = us.shape[0]
+    dt = jnp.broadcast_to(jnp.asarray(dt, xs.dtype), (n,))
+    grid = jnp.concatenate([jnp.zeros((1,), xs.dtype), jnp.cumsum(dt)])
+    t = jnp.clip(jnp.asarray(t, xs.dtype), 0.0, grid[-1])
+    k = jnp.clip(jnp.searchsorted(grid, t, side="right") - 1, 0, n - 1)
+    alpha = (t - grid[k]) / dt[k]
+    state = (1.0 - alpha) * xs[k] + alpha * xs[k + 1]
+    return PlanSample(state=state, forces=us[k], stage=k)
+
+
+# --- (b), (c) wrenches (14)-(15) ----------------------------------------------------------------
+
+
+def feedforward_wrench(forces: Array, foot_positions: Array, com_position: Array) -> Array:
+    """W_ff^d of (14): (sum u_i, sum p_cf,i x u_i), p_cf,i = p_f,i - p_c^d.
+
+    forces (12,) u^d, foot_positions (4, 3), com_position (3,) p_c^d  ->  (6,)
+    """
+    f = forces.reshape(NUM_FEET, 3)
+    lever = foot_positions - com_position
+    return jnp.concatenate([jnp.sum(f, axis=0), jnp.sum(jnp.cross(lever, f), axis=0)])
+
+
+def feedback_wrench(desired: Array, actual: Array, params: WBCParams) -> Array:
+    """W_fb^d of (15), world frame (see the module docstring).
+
+    desired (12,) x^d, actual (12,) x  ->  (6,)
+    """
+    rot_d = rotation_matrix(desired[6:9])
+    rot_b = rotation_matrix(actual[6:9])
+    orientation_error = rot_b @ rotation_vector(rot_b.T @ rot_d)
+    omega_error = rot_d @ desired[9:12] - rot_b @ actual[9:12]
+    pose_error = jnp.concatenate([desired[0:3] - actual[0:3], orientation_error])
+    twist_error = jnp.concatenate([desired[3:6] - actual[3:6], omega_error])
+    return params.stiffness * pose_error + params.damping * twist_error
+
+
+# --- (d) GRF projection QP (16)-(17) ------------------------------------------------------------
+
+
+def wrench_matrix(foot_positions: Array, com_position: Array, contact_flags: Array) -> Array:
+    """A of (16): [delta_i I; delta_i [p_cf,i x]] (6, 12); foot_positions (4, 3), p_c (3,),
+    contact_flags (4,)."""
+    lever = foot_positions - com_position
+    blocks = jnp.concatenate(
+        [jnp.broadcast_to(jnp.eye(3, dtype=lever.dtype), (NUM_FEET, 3, 3)), skew(lever)], axis=1
+    )  # (4, 6, 3)
+    blocks = blocks * contact_flags[:, None, None]
+    return jnp.concatenate([blocks[i] for i in range(NUM_FEET)], axis=1)
+
+
+def force_constraints(
+    contact_flags: Array, contact_normals: Array, params: WBCParams
+) -> tuple[Array, Array]:
+    """(G, h) with G f + h >= 0 (17b): the six rows per foot of ``ocp.constraint_matrices`` —
+    friction pyramid and normal bounds in the contact frame for stance feet, the box
+    |f_j| <= f_max for swing feet (whose T term pulls them to u^d = 0).  G (24, 12), h (24,)."""
+    dtype = contact_normals.dtype
+    zeros = jnp.zeros((NUM_FEET, 3), dtype)
+    stage = StageData(
+        x_ref=jnp.zeros((NX,), dtype),
+        u_ref=jnp.zeros((3 * NUM_FEET,), dtype),
+        foot_positions=zeros,
+        contact_flags=jnp.asarray(contact_flags, dtype),
+        contact_normals=contact_normals,
+        friction_coefficient=params.friction_coefficient,
+        force_min=params.force_min,
+        force_max=params.force_max,
+        hip_to_foot_ref=zeros,
+    )
+    return constraint_matrices(stage)
+
+
+def projection_qp(
+    wrench_map: Array, wrench: Array, desired_forces: Array, contact_flags: Array,
+    contact_normals: Array, params: WBCParams,
+) -> DenseQP:
+    """The QP (17): min ||A f - b||_S^2 + ||f - u^d||_T^2 s.t. (17b), as 1/2 f^T H f + g^T f.
+
+    wrench_map A (6, 12), wrench b (6,), desired_forces u^d (12,), contact_flags (4,),
+    contact_normals (4, 3) unit, world frame.
+    """
+    a, s, t = wrench_map, params.wrench_weight, params.force_weight
+    hessian = 2.0 * (a.T @ (s[:, None] * a) + jnp.diag(t))
+    gradient = -2.0 * (a.T @ (s * wrench) + t * desired_forces)
+    g_mat, h_vec = force_constraints(contact_flags, contact_normals, params)
+    return DenseQP(H=hessian, g=gradient, G=g_mat, h=h_vec)
+
+
+# --- (e) torque mapping (18) ---------------------------------------------------------------------
+
+
+def foot_jacobians(m: mjx.Model, d: mjx.Data, indices: ModelIndices) -> Array:
+    """Translational Jacobians of the foot centres (sites) from MJX: (4, 3, nv), world frame.
+
+    ``d`` must hold the kinematics of its qpos (``mjx.forward``, or ``mjx.kinematics`` and
+    ``mjx.com_pos``).
+    """
+    rows = []
+    for site, body in zip(indices.foot_sites, indices.foot_bodies):
+        jacp, _ = mjx.jac(m, d, d.site_xpos[site], body)
+        rows.append(jacp.T)
+    return jnp.stack(rows)
+
+
+def joint_torques(m: mjx.Model, d: mjx.Data, forces: Array, indices: ModelIndices) -> Array:
+    """tau* = -J^T f^d + h(q, qdot) of (18) for the 12 leg joints.
+
+    forces (12,) f^d: ground-reaction forces on the feet, world frame.  h = qfrc_bias (gravity,
+    Coriolis, centrifugal) from ``d``, which must come from ``mjx.forward`` at the current
+    (qpos, qvel).  Joint accelerations are neglected, as in the paper.  Returns (12,).
+    """
+    jac = foot_jacobians(m, d, indices)  # (4, 3, nv)
+    generalized = d.qfrc_bias - jnp.einsum("fkv,fk->v", jac, forces.reshape(NUM_FEET, 3))
+    return generalized[jnp.asarray(indices.joint_dofs)]
+
+
+# --- (f) swing trajectory (19) -------------------------------------------------------------------
+
+
+def swing_frame(lift_off: Array, touch_down: Array) -> Array:
+    """Rotation (3, 3) of the swing frame S (Fig. 7), columns (X, Y, Z) in W: X along
+    L_sw = touch_down - lift_off, Y perpendicular to X and world z, Z = X x Y.  For
+    L_sw = 0 (stepping in place) X is world x; for a vertical L_sw, Y is world y."""
+    step = touch_down - lift_off
+    length = jnp.linalg.norm(step)
+    ex = jnp.asarray([1.0, 0.0, 0.0], step.dtype)
+    ez = jnp.asarray([0.0, 0.0, 1.0], step.dtype)
+    x_axis = jnp.where(length > 1e-9, step / jnp.where(length > 1e-9, length, 1.0), ex)
+    y_axis = jnp.cross(ez, x_axis)
+    y_norm = jnp.linalg.norm(y_axis)
+    y_axis = jnp.where(
+        y_norm > 1e-9, y_axis / jnp.where(y_norm > 1e-9, y_norm, 1.0),
+        jnp.asarray([0.0, 1.0, 0.0], step.dtype),
+    )
+    return jnp.stack([x_axis, y_axis, jnp.cross(x_axis, y_axis)], axis=-1)
+
+
+def swing_trajectory(
+    lift_off: Array, touch_down: Array, elapsed: Array, duration: Array, height: Array
+) -> tuple[Array, Array]:
+    """Foot position and velocity on the semi-ellipse (19), world frame.
+
+    lift_off (3,), touch_down (3,), elapsed t_sw (), duration T_sw^d () (f_sw = 1 / T_sw^d),
+    height H_sw ().  t_sw is clipped to [0, T_sw^d] (the foot rests at the ends).
+    Returns p_f^sw (3,), pdot_f^sw (3,).
+    """
+    rot = swing_frame(lift_off, touch_down)
+    length = jnp.linalg.norm(touch_down - lift_off)
+    inside = (elapsed >= 0.0) & (elapsed <= duration)
+    phase = jnp.pi * jnp.clip(elapsed, 0.0, duration) / duration
+    rate = jnp.where(inside, jnp.pi / duration, 0.0)
+    zero = jnp.zeros_like(phase)
+    p_s = jnp.stack([0.5 * length * (1.0 - jnp.cos(phase)), zero, height * jnp.sin(phase)])
+    v_s = rate * jnp.stack([0.5 * length * jnp.sin(phase), zero, height * jnp.cos(phase)])
+    return lift_off + rot @ p_s, rot @ v_s
+
+
+def foot_references(
+    contact_flags: Array, stance_positions: Array, lift_off: Array, touch_down: Array,
+    elapsed: Array, duration: Array, height: Array,
+) -> tuple[Array, Array]:
+    """Desired foot positions and velocities (4, 3) for the IK: stance feet stay at
+    ``stance_positions`` (zero velocity), swing feet follow (19).
+
+    contact_flags (4,), stance_positions, lift_off, touch_down (4, 3), elapsed, duration (4,),
+    height ().
+    """
+    def one(lo, td, te, tsw):
+        return swing_trajectory(lo, td, te, tsw, height)
+
+    swing_p, swing_v = [], []
+    for i in range(NUM_FEET):
+        p, v = one(lift_off[i], touch_down[i], elapsed[i], duration[i])
+        swing_p.append(p)
+        swing_v.append(v)
+    stance = contact_flags[:, None] > 0.5
+    position = jnp.where(stance, stance_positions, jnp.stack(swing_p))
+    velocity = jnp.where(stance, 0.0, jnp.stack(swing_v))
+    return position, velocity
+
+
+# --- (g) leg inverse kinematics ------------------------------------------------------------------
+
+
+def leg_inverse_kinematics(
+    foot_positions: Array, foot_velocities: Array, base: BaseState, haa_in_trunk: Array
+) -> tuple[Array, Array]:
+    """q^d, qdot^d (12,) putting the feet at world positions / velocities (4, 3) for a trunk
+    pose and twist ``base``; haa_in_trunk (4, 3).
+
+    The trunk-frame foot position relative to the HAA joint is
+    p = R_b^T (p_f - p_b) - p_haa, and its rate R_b^T (pdot_f - v_b) - C omega x (p + p_haa);
+    qdot = J(q)^-1 pdot with J of ``kinematics.foot_jacobian``.
+    """
+    rel = (foot_positions - base.position) @ base.rotation  # rows R_b^T (p_f - p_b)
+    rel_velocity = (foot_velocities - base.velocity) @ base.rotation - jnp.cross(
+        base.omega_body, rel
+    )
+    legs = np.arange(NUM_FEET)
+    q = kinematics.inverse_kinematics(rel - haa_in_trunk, legs)
+    jac = kinematics.foot_jacobian(q, legs)
+    qd = jnp.linalg.solve(jac, rel_velocity[..., None])[..., 0]
+    return q.reshape(-1), qd.reshape(-1)
+
+
+# --- (h) joint-space PD and the 250 Hz update -----------------------------------------------------
+
+
+def joint_pd(
+    q_des: Array, qd_des: Array, q: Array, qd: Array, params: WBCParams
+) -> Array:
+    """tau_fb = K_p (q^d - q) + K_d (qdot^d - qdot) of section VI-E; all (12,)."""
+    return params.joint_stiffness * (q_des - q) + params.joint_damping * (qd_des - qd)
+
+
+class WBCCommand(NamedTuple):
+    """Output of one 250 Hz WBC update, held for the following 1 kHz PD steps.
+
+    feedforward_torque: tau* of (18)                                         (12,)
+    joint_positions:    q^d                                                  (12,)
+    joint_velocities:   qdot^d                                               (12,)
+    forces:             f^d of (17), world frame                             (12,)
+    wrench:             b = W_ff^d + W_fb^d of (16)                          (6,)
+    qp_status:          ``Status`` of the QP (17)                            () int32
+    qp_iterations:                                                           () int32
+    """
+
+    feedforward_torque: Array
+    joint_positions: Array
+    joint_velocities: Array
+    forces: Array
+    wrench: Array
+    qp_status: Array
+    qp_iterations: Array
+
+
+class FootTargets(NamedTuple):
+    """Where the joint PD should put the feet (from ``foot_references``).
+
+    positions:  (4, 3) world
+    velocities: (4, 3) world
+    """
+
+    positions: Array
+    velocities: Array
+
+
+def wbc_update(
+    params: WBCParams,
+    m: mjx.Model,
+    d: mjx.Data,
+    indices: ModelIndices,
+    srbd: SRBDParameters,
+    plan: PlanSample,
+    contact_flags: Array,
+    contact_normals: Array,
+    feet: FootTargets,
+    qp_options: DenseIPMOptions = DenseIPMOptions(),
+) -> WBCCommand:
+    """One WBC update (section VI) at the state of ``d`` (after ``mjx.forward``).
+
+    plan: x^d, u^d from ``sample_plan``; contact_flags (4,) delta of the WBC (the plan's, or the
+    detected contacts); contact_normals (4, 3) world.  Actual CoM state from the MuJoCo state
+    (``model.srbd_state``), actual feet from the foot sites.  If the QP fails (status not
+    SUCCESS / MAX_ITERATIONS) f^d falls back to u^d.
+    """
+    x = srbd_state(d.qpos, d.qvel, srbd.com_in_trunk)
+    feet_now = d.site_xpos[jnp.asarray(indices.foot_sites)]
+    flags = jnp.asarray(contact_flags, x.dtype)
+    w_ff = feedforward_wrench(plan.forces, feet_now, plan.state[0:3])  # (14)
+    w_fb = feedback_wrench(plan.state, x, params)  # (15)
+    wrench = w_ff + w_fb
+    a = wrench_matrix(feet_now, x[0:3], flags)  # (16)
+    qp = projection_qp(a, wrench, plan.forces * jnp.repeat(flags, 3), flags, contact_normals,
+                       params)
+    sol: DenseQPSolution = solve_dense_qp(qp, qp_options)  # (17)
+    usable = sol.status <= 1  # SUCCESS or MAX_ITERATIONS
+    forces = jnp.where(usable, sol.x, plan.forces)
+    tau_ff = joint_torques(m, d, forces, indices)  # (18)
+    q_des, qd_des = leg_inverse_kinematics(
+        feet.positions, feet.velocities, base_state(d.qpos, d.qvel), srbd.haa_in_trunk
+    )
+    return WBCCommand(
+        feedforward_torque=tau_ff,
+        joint_positions=q_des,
+        joint_velocities=qd_des,
+        forces=forces,
+        wrench=wrench,
+        qp_status=sol.status,
+        qp_iterations=sol.stats.iterations,
+    )
+
+
+def total_torque(
+    command: WBCCommand, q: Array, qd: Array, params: WBCParams
+) -> Array:
+    """tau_d = tau* + tau_fb (Fig. 2), clipped to the torque limits; the 1 kHz part.
+
+    q, qd: leg joint positions / velocities (12,) (``model.leg_joints``).
+    """
+    tau = command.feedforward_torque + joint_pd(
+        command.joint_positions, command.joint_velocities, q, qd, params
+    )
+    return jnp.clip(tau, -params.torque_limit, params.torque_limit)
+
+
+__all__ = [
+    "FootTargets",
+    "PlanSample",
+    "WBCCommand",
+    "WBCParams",
+    "default_params",
+    "feedback_wrench",
+    "feedforward_wrench",
+    "foot_jacobians",
+    "foot_references",
+    "force_constraints",
+    "joint_pd",
+    "joint_torques",
+    "leg_inverse_kinematics",
+    "projection_qp",
+    "sample_plan",
+    "swing_frame",
+    "swing_trajectory",
+    "total_torque",
+    "wbc_update",
+]
