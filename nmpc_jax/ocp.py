@@ -193,7 +193,7 @@ def step(
     model: ModelData,
     stage: StageData,
     integrator: Integrator = Integrator.IMPLICIT_MIDPOINT,
-    newton_iterations: int = 3,
+    newton_iterations: int = 4,
 ) -> Array:
     """x_{k+1} = f(x_k, u_k, a_k), eq. (6), with the stage's model data and parameters a_k."""
     return discretize(
@@ -231,7 +231,7 @@ def rollout(
     x0: Array,
     us: Array,
     integrator: Integrator = Integrator.IMPLICIT_MIDPOINT,
-    newton_iterations: int = 3,
+    newton_iterations: int = 4,
 ) -> Array:
     """States (N + 1, 12) from x0 under the inputs us (N, 12) with the OCP's discrete model."""
 

@@ -41,7 +41,7 @@ class RTIOptions:
     """
 
     integrator: Integrator = Integrator.IMPLICIT_MIDPOINT
-    newton_iterations: int = 3
+    newton_iterations: int = 4
     qp: IPMOptions = IPMOptions(max_iterations=25, tolerance=1e-6)
 
     def __post_init__(self):

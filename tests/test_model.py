@@ -151,7 +151,7 @@ def test_integrator_convergence_order(method, order):
 def test_implicit_midpoint_solves_its_equation():
     x, u, feet, flags, params = _random_problem(RNG)
     dt = jnp.asarray(0.04)
-    z = discretize(srbd_dynamics, x, u, (feet, flags, params), dt, Integrator.IMPLICIT_MIDPOINT, 3)
+    z = discretize(srbd_dynamics, x, u, (feet, flags, params), dt, Integrator.IMPLICIT_MIDPOINT, 4)
     residual = z - x - dt * srbd_dynamics(0.5 * (x + z), u, feet, flags, params)
     assert float(jnp.max(jnp.abs(residual))) < 1e-13
 
