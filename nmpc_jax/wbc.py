@@ -378,13 +378,16 @@ def wbc_update(
     contact_normals: Array,
     feet: FootTargets,
     qp_options: DenseIPMOptions = DenseIPMOptions(),
+    ik_base: BaseState | None = None,
 ) -> WBCCommand:
     """One WBC update (section VI) at the state of ``d`` (after ``mjx.forward``).
 
     plan: x^d, u^d from ``sample_plan``; contact_flags (4,) delta of the WBC (the plan's, or the
     detected contacts); contact_normals (4, 3) world.  Actual CoM state from the MuJoCo state
     (``model.srbd_state``), actual feet from the foot sites.  If the QP fails (status not
-    SUCCESS / MAX_ITERATIONS) f^d falls back to u^d.
+    SUCCESS / MAX_ITERATIONS) f^d falls back to u^d.  ``ik_base``: the trunk pose the IK of the
+    joint targets uses; None = the actual one (stance-leg PD then only damps foot slip), or
+    e.g. ``desired_base(plan.state, srbd)`` (stance-leg PD then also pulls the trunk to x^d).
     """
     x = srbd_state(d.qpos, d.qvel, srbd.com_in_trunk)
     feet_now = d.site_xpos[jnp.asarray(indices.foot_sites)]
@@ -400,7 +403,8 @@ def wbc_update(
     forces = jnp.where(usable, sol.x, plan.forces)
     tau_ff = joint_torques(m, d, forces, indices)  # (18)
     q_des, qd_des = leg_inverse_kinematics(
-        feet.positions, feet.velocities, base_state(d.qpos, d.qvel), srbd.haa_in_trunk
+        feet.positions, feet.velocities,
+        base_state(d.qpos, d.qvel) if ik_base is None else ik_base, srbd.haa_in_trunk,
     )
     return WBCCommand(
         feedforward_torque=tau_ff,
@@ -410,6 +414,18 @@ def wbc_update(
         wrench=wrench,
         qp_status=sol.status,
         qp_iterations=sol.stats.iterations,
+    )
+
+
+def desired_base(state: Array, srbd: SRBDParameters) -> BaseState:
+    """Trunk pose / twist of an SRBD state (12,) (inverse of ``model.srbd_state``)."""
+    rot = rotation_matrix(state[6:9])
+    c = srbd.com_in_trunk
+    return BaseState(
+        position=state[0:3] - rot @ c,
+        rotation=rot,
+        velocity=state[3:6] - rot @ jnp.cross(state[9:12], c),
+        omega_body=state[9:12],
     )
 
 
@@ -432,6 +448,7 @@ __all__ = [
     "WBCCommand",
     "WBCParams",
     "default_params",
+    "desired_base",
     "feedback_wrench",
     "feedforward_wrench",
     "foot_jacobians",
