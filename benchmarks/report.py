@@ -1,0 +1,117 @@
+"""Markdown tables from result files (``nmpc-bench report FILE...``): the tables of
+benchmarks/README.md are pasted from this output, so every figure there comes from a JSON."""
+
+from __future__ import annotations
+
+
+def _f(x, digits: int = 0) -> str:
+    if x is None:
+        return "–"
+    if isinstance(x, float):
+        return f"{x:,.{digits}f}"
+    return str(x)
+
+
+def _machine(m: dict) -> str:
+    load = m.get("load_average", [None])[0]
+    end = m.get("load_average_end", [None])[0]
+    return (f"{m['cpu_model']} ({m['cpu_affinity']} cores), {m['device']['kind']} "
+            f"[{m['backend']}], jax {m['jax']}, Python {m['python']}, {m['date']}, "
+            f"1-min load {_f(load, 2)} → {_f(end, 2)}, commit {(m['git']['commit'] or '?')[:8]}")
+
+
+def _latency(r: dict) -> list[str]:
+    lines = ["| N | dtype | prepare µs | feedback µs | RTI step µs (min–max) | QP it. (max) | "
+             "SQP µs (min–max) | SQP it. | RTI status |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for x in r["results"]:
+        s = x["rti_step_us"]
+        sqp = x.get("sqp_us")
+        sqp_cell = "–" if not sqp else (f"{_f(sqp['median'])} ({_f(sqp['min'])}–"
+                                        f"{_f(sqp['max'])})")
+        sqp_it = x.get("sqp_iterations", {}).get("median")
+        lines.append(
+            f"| {x['N']} | {x['dtype']} | {_f(x['prepare_us']['median'])} | "
+            f"{_f(x['feedback_us']['median'])} | {_f(s['median'])} ({_f(s['min'])}–"
+            f"{_f(s['max'])}) | {_f(x['qp_iterations']['median'])} "
+            f"({x['qp_iterations']['max']:.0f}) | {sqp_cell} | {_f(sqp_it)} | "
+            f"{', '.join(f'{k} {v}' for k, v in x['rti_status'].items())} |")
+    return lines
+
+
+def _throughput(r: dict) -> list[str]:
+    lines = ["| N | dtype | batch | status | RTI steps/s | µs per robot-step | QP it. max | "
+             "peak memory MiB | program MiB |", "|---|---|---|---|---|---|---|---|---|"]
+    for res in r["results"]:
+        for b in res["batches"]:
+            mem = b.get("memory", {})
+            peak = mem.get("device_peak_bytes") or mem.get("host_peak_rss_bytes")
+            est = b.get("memory_estimate_bytes")
+            lines.append(
+                f"| {res['N']} | {res['dtype']} | {b['batch']} | {b.get('status')} | "
+                f"{_f(b.get('steps_per_s'))} | {_f(b.get('us_per_robot_step'), 1)} | "
+                f"{_f(b.get('qp_iterations_max'))} | "
+                f"{'–' if peak is None else _f(peak / 2**20)} | "
+                f"{'–' if est is None else _f(est / 2**20)} |")
+    return lines
+
+
+def _compile(r: dict) -> list[str]:
+    lines = ["| target | N | dtype | cold lower s | cold compile s | cold total s | "
+             "cached lower s | cached compile s | cached total s | repeats |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for x in r["results"]:
+        g = lambda k: _f(x[k]["median"], 2)  # noqa: E731
+        lines.append(
+            f"| {x['target']} | {x['N']} | {x['dtype']} | {g('cold_lower_s')} | "
+            f"{g('cold_compile_s')} | {g('cold_lower_plus_compile_s')} | {g('cached_lower_s')} | "
+            f"{g('cached_compile_s')} | {g('cached_lower_plus_compile_s')} | "
+            f"{x['cold_lower_s']['n']} |")
+    return lines
+
+
+def _peers(r: dict) -> list[str]:
+    lines = ["| solver | median µs | min µs | max µs | iterations (median) | ratio to nmpc_jax |",
+             "|---|---|---|---|---|---|"]
+    for res in r["results"]:
+        s = res["solvers"]
+        base = {"rti": s["nmpc_jax_rti_step"]["time_us"]["median"],
+                "sqp": s["nmpc_jax_sqp"]["time_us"]["median"]}
+        names = {"nmpc_jax_rti_step": ("nmpc_jax RTI step (fused jit)", "rti", "qp_iterations"),
+                 "nmpc_jax_prepare_plus_feedback": ("nmpc_jax prepare + feedback", "rti", None),
+                 "casadi_hpipm_rti": ("CasADi + HPIPM RTI", "rti", "qp_iterations"),
+                 "nmpc_jax_sqp": ("nmpc_jax SQP (converged)", "sqp", "iterations"),
+                 "ipopt": ("IPOPT (converged)", "sqp", "iterations")}
+        for key, (label, kind, it_key) in names.items():
+            if key not in s:
+                continue
+            t = s[key]["time_us"]
+            its = s[key][it_key]["median"] if it_key else None
+            lines.append(f"| {label} | {_f(t['median'])} | {_f(t['min'])} | {_f(t['max'])} | "
+                         f"{_f(its)} | {t['median'] / base[kind]:.2f} |")
+        h = s["casadi_hpipm_rti"]
+        lines.append("")
+        lines.append(
+            f"N = {res['N']}, {res['ticks']} ticks. CasADi + HPIPM split: prepare "
+            f"{_f(h['prepare_us']['median'])} µs, feedback {_f(h['feedback_us']['median'])} µs "
+            f"(of which inside HPIPM {_f(h['hpipm_internal_us']['median'])} µs); nmpc_jax "
+            f"prepare {_f(s['nmpc_jax_prepare_plus_feedback']['prepare_us']['median'])} µs, "
+            f"feedback {_f(s['nmpc_jax_prepare_plus_feedback']['feedback_us']['median'])} µs. "
+            "Agreement (max over ticks of max |Δ| / max(|ref|, 1)): "
+            + ", ".join(f"{k} {v['max']:.1e}" for k, v in res["agreement"].items()) + ".")
+    return lines
+
+
+_TABLES = {"latency": _latency, "throughput": _throughput, "compile": _compile, "peers": _peers}
+
+
+def markdown(reports: list[dict]) -> str:
+    out = []
+    for r in reports:
+        out.append(f"### {r['benchmark']}: `{' '.join(r['command'])}`")
+        out.append("")
+        out.append(_machine(r["machine"]))
+        out.append("")
+        out.extend(_TABLES[r["benchmark"]](r))
+        out.append("")
+    return "\n".join(out)

@@ -1,0 +1,148 @@
+"""Smoke tests of the benchmark CLI (benchmarks/) and a correctness check of its peers.
+
+Small problems (N = 10, a few ticks, batch 2) so that the default run stays short; one set of
+solver options everywhere so that the jit caches are shared between tests.  The peers check is
+a real one: the CasADi + HPIPM RTI step, linearised by CasADi at nmpc_jax's linearisation point,
+must give nmpc_jax's RTI step (same QP, both solved tightly) to 1e-6, and IPOPT nmpc_jax's
+converged SQP.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from benchmarks import cli, common, compile_time, latency, peers, report, throughput
+from nmpc_jax.peers import casadi_nlp, casadi_rti
+from nmpc_jax.types import Trajectory
+
+N = 10
+SOLVER = common.SolverConfig(qp_max_iterations=50, qp_tolerance=1e-10)
+TIGHT_HPIPM = (("res_g_max", 1e-10), ("res_b_max", 1e-10), ("res_d_max", 1e-10),
+               ("res_m_max", 1e-10), ("iter_max", 50))
+MACHINE_KEYS = {"date", "cpu_model", "cpu_count", "load_average", "python", "jax", "jaxlib",
+                "backend", "device", "git"}
+
+
+def _positive_finite_stats(stats: dict) -> None:
+    assert stats["n"] > 0
+    for key in ("median", "min", "max", "mean"):
+        assert math.isfinite(stats[key]) and stats[key] > 0, (key, stats)
+    assert stats["min"] <= stats["median"] <= stats["max"]
+
+
+@pytest.fixture(scope="module")
+def peers_report():
+    config = peers.PeersConfig(N=N, ticks=3, warmup=1, hpipm_options=TIGHT_HPIPM,
+                               solver=SOLVER)
+    return peers.run(config, progress=False)
+
+
+def test_peers_agree_with_nmpc_jax(peers_report):
+    (res,) = peers_report["results"]
+    assert res["ticks"] == 3
+    a = res["agreement"]
+    for key in ("hpipm_vs_rti_xs", "hpipm_vs_rti_us", "ipopt_vs_sqp_xs", "ipopt_vs_sqp_us"):
+        assert a[key]["max"] <= 1e-6, (key, a[key])
+    s = res["solvers"]
+    assert s["casadi_hpipm_rti"]["status"] == {"0": 3}
+    assert s["ipopt"]["success"] == 3
+    assert s["nmpc_jax_sqp"]["status"] == {"SUCCESS": 3}
+    for name in s:
+        _positive_finite_stats(s[name]["time_us"])
+    for ratio in res["ratios"].values():
+        assert common.finite_positive(ratio)
+
+
+def test_hpipm_qp_blocks_equal_nmpc_jax_linearisation():
+    loop = common.ClosedLoop(N, "float64", SOLVER.options())
+    tick = loop.initial_tick()
+    guess = tick.state.trajectory
+    rng = np.random.default_rng(0)
+    # A dynamically inconsistent point, so that b != 0 and the Jacobians are off the reference.
+    xs = np.asarray(guess.xs) + 0.01 * rng.normal(size=guess.xs.shape)
+    us = np.asarray(guess.us) + 5.0 * rng.normal(size=guess.us.shape)
+    state = tick.state._replace(trajectory=Trajectory(jnp.asarray(xs), jnp.asarray(us)))
+    qp = loop.prepare(tick.ocp, state, options=SOLVER.options()).qp
+    blocks = casadi_rti.HpipmRTI(N).qp_blocks(casadi_nlp.numeric_ocp(tick.ocp), xs, us)
+    for key in ("Q", "S", "R", "q", "r", "A", "B", "b", "D", "d"):
+        ours = np.asarray(getattr(qp, key))[:N]
+        scale = max(float(np.max(np.abs(ours))), 1.0)
+        assert np.max(np.abs(blocks[key] - ours)) <= 1e-10 * scale, key
+    assert np.max(np.abs(blocks["b"])) > 1e-4
+
+
+def test_latency_report_schema(tmp_path):
+    out = tmp_path / "latency.json"
+    assert cli.main(["latency", "--N", str(N), "--dtype", "float64", "--ticks", "3",
+                     "--warmup", "1", "--qp-max-iterations", "50", "--qp-tolerance", "1e-10",
+                     "--quiet",
+                     "--json", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["schema"] == common.SCHEMA and rep["benchmark"] == "latency"
+    assert MACHINE_KEYS <= set(rep["machine"])
+    assert rep["machine"]["cpu_model"]
+    (row,) = rep["results"]
+    assert (row["N"], row["dtype"], row["ticks"]) == (N, "float64", 3)
+    for key in ("prepare_us", "feedback_us", "prepare_plus_feedback_us", "rti_step_us",
+                "sqp_us", "qp_iterations", "sqp_iterations"):
+        _positive_finite_stats(row[key])
+    assert sum(row["rti_status"].values()) == 3
+    assert "| 10 | float64 |" in report.markdown([rep])
+
+
+@pytest.mark.slow
+def test_latency_float32():
+    rep = latency.run(latency.LatencyConfig(horizons=(N,), dtypes=("float32",), ticks=2,
+                                            warmup=1, sqp=False, solver=SOLVER), progress=False)
+    (row,) = rep["results"]
+    assert row["dtype"] == "float32"
+    _positive_finite_stats(row["rti_step_us"])
+    assert "sqp_us" not in row
+
+
+def test_throughput_report_schema():
+    """B = 2 runs; B = 4 is predicted to exceed the (tiny) time budget and is skipped."""
+    config = throughput.ThroughputConfig(N=N, dtypes=("float64",), batches=(2, 4), warm_ticks=1,
+                                         min_repeats=2, min_time_s=0.0, max_call_s=1e-6,
+                                         solver=SOLVER)
+    rep = throughput.run(config, progress=False)
+    (res,) = rep["results"]
+    row, skipped = res["batches"]
+    assert row["status"] == "ok" and row["batch"] == 2 and row["repeats"] == 2
+    for key in ("steps_per_s", "us_per_robot_step", "median_s", "compile_s"):
+        assert common.finite_positive(row[key]), key
+    assert row["success_fraction"] == 1.0
+    mem = row["memory"]
+    assert common.finite_positive(mem["device_peak_bytes"] or mem["host_peak_rss_bytes"])
+    assert skipped["status"] == "skipped_time" and skipped["batch"] == 4
+    full = {**rep, "command": ["x"], "schema": common.SCHEMA, "machine": common.machine_info()}
+    assert "| 10 | float64 | 2 | ok |" in report.markdown([full])
+
+
+def test_throughput_stops_at_memory_limit(monkeypatch):
+    monkeypatch.setattr(throughput, "_memory_limit", lambda: (1024, "test limit"))
+    config = throughput.ThroughputConfig(N=N, dtypes=("float64",), batches=(2, 4), warm_ticks=1,
+                                         min_repeats=1, min_time_s=0.0, solver=SOLVER)
+    (res,) = throughput.run(config, progress=False)["results"]
+    assert [b["status"] for b in res["batches"]] == ["skipped_memory"]
+    assert "test limit" in res["batches"][0]["reason"]
+
+
+@pytest.mark.slow
+def test_compile_cold_and_cached():
+    """Two fresh processes share a cache directory: the second reads the cache."""
+    rep = compile_time.run(compile_time.CompileConfig(N=N, targets=("rti_step",), repeats=1,
+                                                      solver=SOLVER), progress=False)
+    (row,) = rep["results"]
+    cold, cached = row["cold_runs"][0], row["cached_runs"][0]
+    assert cold["cache_entries_after"] > cold["cache_entries_before"]
+    assert cached["cache_entries_after"] == cached["cache_entries_before"]
+    assert cached["compile_s"] < cold["compile_s"]
+    for run in (cold, cached):
+        for key in ("lower_s", "compile_s", "first_run_s"):
+            assert common.finite_positive(run[key])
