@@ -1,0 +1,497 @@
+"""HyQ in MJX under the NMPC and the whole-body controller, as one ``lax.scan`` (issue 5).
+
+Rates (paper section VIII-A): physics and joint PD at 1 kHz (the MJCF timestep), the WBC of
+``nmpc_jax.wbc`` every ``wbc_every`` = 4 physics steps (250 Hz), one RTI step every
+``wbc_per_tick`` = 10 WBC updates (25 Hz, the stage-0 sampling time 40 ms).  The scan is nested:
+ticks (RTI) > WBC updates > physics steps, so every rate is exact and nothing is branched.
+
+One control tick at time t_k:
+  1. state estimate x = ``model.srbd_state`` of the simulator state; feet = foot-site positions
+     minus the foot radius (the contact points on flat ground); measured contacts = foot geom
+     within ``contact_threshold`` of the terrain (MJX contact distances);
+  2. ``generator.generate(..., measured_contacts=...)`` (re-synchronises the gait counter,
+     Fig. 6) and ``rti.rti_step`` on the shifted previous plan;
+  3. ten WBC updates at t_k + 4 ms j: the plan is re-sampled (``wbc.sample_plan``), the contact
+     flags come from the (re-synchronised) gait counter at that instant, swing feet follow (19)
+     from their lift-off point to the planned foothold (plus the foot radius), stance feet are
+     held at the point where their swing ended; the IK uses the desired trunk pose of the plan
+     (``wbc.desired_base``) by default (see ``SimConfig.ik_desired_base``);
+  4. four physics steps per WBC update with tau = tau* + PD, and the external push.
+
+Everything that differs between trials is traced (``Trial``: command schedule, push, friction,
+trunk mass scale; ``ControllerParams``: WBC gains, generator parameters, weights, heightmap), so
+``jax.vmap(run)`` over trials is one program.  The library never jits.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from nmpc_jax import ocp as ocp_lib
+from nmpc_jax import rti, terrain, wbc
+from nmpc_jax.model import ModelIndices, SRBDParameters, leg_joints, model_indices
+from nmpc_jax.model import matrix_to_euler, quaternion_to_matrix, srbd_parameters, srbd_state
+from nmpc_jax.model import standing_data
+from nmpc_jax.reference import gait as gait_lib
+from nmpc_jax.reference import generator
+from nmpc_jax.sim import metrics
+from nmpc_jax.terrain import Heightmap
+from nmpc_jax.types import NUM_FEET, Array, OCPData, Weights
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Static options (hashable).
+
+    ticks:             number of RTI ticks (simulated time = ticks * 40 ms)
+    horizon:           N of the OCP
+    wbc_every:         physics steps per WBC update (4 at 1 kHz: 250 Hz)
+    wbc_per_tick:      WBC updates per RTI tick (10: 25 Hz)
+    log_every:         WBC updates per log sample (must divide wbc_per_tick)
+    contact_threshold: a foot is in contact when its distance to the terrain is at most this [m]
+    ik_desired_base:   IK of the joint targets with the planned trunk pose (True) or the
+                       actual one (False; with the paper's T >> S the stance PD then does not
+                       correct the trunk and HyQ sinks, see wbc.wbc_update)
+    rti:               RTIOptions
+    wbc_qp:            options of the dense IPM of (17)
+    """
+
+    ticks: int
+    horizon: int = 50
+    wbc_every: int = 4
+    wbc_per_tick: int = 10
+    log_every: int = 1
+    contact_threshold: float = 0.005
+    ik_desired_base: bool = True
+    rti: rti.RTIOptions = rti.RTIOptions()
+    wbc_qp: wbc.DenseIPMOptions = wbc.DenseIPMOptions(max_iterations=20, tolerance=1e-8)
+
+    def __post_init__(self):
+        for name in ("ticks", "horizon", "wbc_every", "wbc_per_tick", "log_every"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a positive int, got {getattr(self, name)!r}.")
+        if self.wbc_per_tick % self.log_every:
+            raise ValueError(
+                f"log_every ({self.log_every}) must divide wbc_per_tick ({self.wbc_per_tick}).")
+        if self.contact_threshold < 0:
+            raise ValueError("contact_threshold must be non-negative (m).")
+
+
+class Trial(NamedTuple):
+    """What differs between trials (all traced; vmap over a leading axis).
+
+    command_times:  start time of each command segment [s], increasing, first 0      (K,)
+    commands:       (v_x, v_y, omega_z) of each segment (horizontal frame)            (K, 3)
+    push_force:     world-frame force on the trunk CoM [N]                             (3,)
+    push_start:     [s]                                                                ()
+    push_duration:  [s]                                                                ()
+    friction:       sliding friction of every terrain and foot geom (MuJoCo takes the
+                    max of a pair)                                                     ()
+    mass_scale:     factor on the trunk mass and inertia of the plant (not of the MPC) ()
+    """
+
+    command_times: Array
+    commands: Array
+    push_force: Array
+    push_start: Array
+    push_duration: Array
+    friction: Array
+    mass_scale: Array
+
+
+def make_trial(commands=((0.0, 0.0, 0.0),), command_times=None, push_force=(0.0, 0.0, 0.0),
+               push_start=0.0, push_duration=0.0, friction=1.0, mass_scale=1.0,
+               dtype=jnp.float64) -> Trial:
+    """A Trial; ``command_times`` defaults to one segment per second (0, 1, 2, ...)."""
+    commands = jnp.atleast_2d(jnp.asarray(commands, dtype))
+    if commands.shape[-1] != 3:
+        raise ValueError(f"commands must have shape (K, 3) (v_x, v_y, omega_z), got "
+                         f"{commands.shape}.")
+    k = commands.shape[0]
+    times = jnp.arange(k, dtype=dtype) if command_times is None else jnp.asarray(
+        command_times, dtype)
+    if times.shape != (k,):
+        raise ValueError(f"command_times must have shape ({k},), got {times.shape}.")
+    a = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    return Trial(times, commands, a(push_force), a(push_start), a(push_duration), a(friction),
+                 a(mass_scale))
+
+
+class ControllerParams(NamedTuple):
+    """Traced controller data: WBC gains, generator parameters, NMPC weights, heightmap."""
+
+    wbc: wbc.WBCParams
+    generator: generator.GeneratorParams
+    weights: Weights
+    heightmap: Heightmap
+
+
+class SimLog(NamedTuple):
+    """Logs of one trial.  Per sample (every ``log_every`` WBC updates; leading axis S):
+
+    time:              () [s]                                       (S,)
+    qpos_base:         trunk position and quaternion (w, x, y, z)   (S, 7)
+    qvel_base:         trunk linear velocity (world), angular (trunk) (S, 6)
+    state:             actual SRBD state                             (S, 12)
+    planned_state:     x^d re-sampled from the plan                  (S, 12)
+    command:           (v_x, v_y, omega_z) in force                  (S, 3)
+    wbc_forces:        f^d of the QP (17), world                     (S, 12)
+    contact_forces:    simulated contact forces on the feet, world   (S, 12)
+    foot_positions:    foot centres, world                           (S, 4, 3)
+    contact_flags:     planned (gait counter) flags used by the WBC  (S, 4)
+    measured_contacts: detected contacts                             (S, 4)
+    zmp_margin_wbc:    (9) of the WBC forces at the actual feet      (S,)
+    wbc_qp_status:                                                   (S,)
+
+    Per RTI tick (leading axis T = ticks):
+
+    tick_time:         ()                                            (T,)
+    planned_forces:    u_0 of the plan                               (T, 12)
+    planned_flags:     stage-0 contact flags of the plan             (T, 4)
+    planned_feet:      stage-0 footholds of the plan                 (T, 4, 3)
+    zmp_margin_plan:   (9) of u_0 at the stage-0 footholds           (T,)
+    rti_status:        ``Status`` code                               (T,)
+    qp_iterations:     IPM iterations                                (T,)
+    gait_phase:        gait counter after re-synchronisation         (T,)
+    """
+
+    time: Array
+    qpos_base: Array
+    qvel_base: Array
+    state: Array
+    planned_state: Array
+    command: Array
+    wbc_forces: Array
+    contact_forces: Array
+    foot_positions: Array
+    contact_flags: Array
+    measured_contacts: Array
+    zmp_margin_wbc: Array
+    wbc_qp_status: Array
+    tick_time: Array
+    planned_forces: Array
+    planned_flags: Array
+    planned_feet: Array
+    zmp_margin_plan: Array
+    rti_status: Array
+    qp_iterations: Array
+    gait_phase: Array
+
+
+class _Feet(NamedTuple):
+    anchor: Array  # lift-off point of a swing / held point of a stance (4, 3)
+    touchdown: Array  # current swing target (4, 3)
+    flags: Array  # flags of the previous WBC update (4,)
+
+
+class _Carry(NamedTuple):
+    data: mjx.Data
+    rti: rti.RTIState
+    gait: gait_lib.GaitState
+    feet: _Feet
+    command: wbc.WBCCommand
+
+
+def default_controller(mj_model: mujoco.MjModel, gait: gait_lib.GaitParams | None = None,
+                       heightmap: Heightmap | None = None, horizon: int = 50,
+                       dtype=jnp.float64) -> ControllerParams:
+    """Paper defaults: WBC of section VIII-A, generator defaults (walk), Table 2 weights; the
+    mobility reference C p_hf^ref of (2c) is the hip-to-contact-point height of the MJCF's
+    "stand" keyframe, (0, 0, -0.599) m, instead of the paper's -0.55 m (HyQ's own stance), so
+    the NMPC keeps the robot at the standing height it starts from (with -0.55 it lowers the
+    trunk by 5 cm)."""
+    idx = model_indices(mj_model)
+    data = standing_data(mj_model)
+    hip_z = float(np.mean([data.xanchor[j][2] for j in idx.haa_joints]))
+    contact_z = float(np.mean(data.site_xpos[list(idx.foot_sites), 2])) - float(
+        mj_model.geom_size[idx.foot_geoms[0], 0])
+    return ControllerParams(
+        wbc=wbc.default_params(dtype),
+        generator=generator.generator_params(
+            gait, hip_to_foot_ref=(0.0, 0.0, contact_z - hip_z), dtype=dtype),
+        weights=ocp_lib.default_weights(horizon, dtype),
+        heightmap=terrain.flat(dtype=dtype) if heightmap is None else heightmap,
+    )
+
+
+def _contact_slots(mj_model: mujoco.MjModel, indices: ModelIndices):
+    """Static contact slot and efc address of each foot in MJX's fixed contact list."""
+    d = standing_data(mj_model)
+    dx = mjx.forward(mjx.put_model(mj_model), mjx.put_data(mj_model, d))
+    contact = dx._impl.contact
+    geom1 = np.asarray(contact.geom1)
+    geom2 = np.asarray(contact.geom2)
+    slots = []
+    for g in indices.foot_geoms:
+        hits = np.flatnonzero((geom1 == g) | (geom2 == g))
+        if len(hits) != 1:
+            raise ValueError(
+                f"foot geom {g} must have exactly one contact slot (one terrain geom), found "
+                f"{len(hits)}; only flat-floor scenes are supported by the contact readout.")
+        if geom2[hits[0]] != g:
+            raise ValueError("expected the foot to be geom2 of its contact pair.")
+        slots.append(int(hits[0]))
+    if not np.all(np.asarray(contact.dim)[slots] == 3):
+        raise ValueError("foot contacts must have condim 3.")
+    efc = np.asarray(contact.efc_address)[slots]
+    return tuple(slots), tuple(int(e) for e in efc)
+
+
+def _foot_contacts(d: mjx.Data, slots, efc_addresses, threshold):
+    """Detected contacts (4,) and contact forces on the feet (12,) world, pyramidal cones."""
+    contact = d._impl.contact
+    idx = jnp.asarray(slots)
+    dist = contact.dist[idx]
+    frame = contact.frame[idx]  # (4, 3, 3) rows: normal, tangent 1, tangent 2
+    mu = contact.friction[idx, 0:2]
+    efc = d._impl.efc_force
+    rows = jnp.stack([efc[jnp.asarray(efc_addresses) + r] for r in range(4)], axis=-1)  # (4, 4)
+    # Pyramid edges n +- mu_1 t_1, n +- mu_2 t_2 (MuJoCo's pyramidal cone, condim 3).
+    normal = jnp.sum(rows, axis=-1)
+    t1 = mu[:, 0] * (rows[:, 0] - rows[:, 1])
+    t2 = mu[:, 1] * (rows[:, 2] - rows[:, 3])
+    force = (normal[:, None] * frame[:, 0] + t1[:, None] * frame[:, 1] + t2[:, None] * frame[:, 2])
+    return (dist <= threshold).astype(dist.dtype), force.reshape(-1)
+
+
+def _command_at(trial: Trial, t: Array) -> Array:
+    k = jnp.clip(jnp.searchsorted(trial.command_times, t, side="right") - 1, 0,
+                 trial.commands.shape[0] - 1)
+    return trial.commands[k]
+
+
+def _first_swing_foothold(stage_flags: Array, stage_feet: Array, fallback: Array) -> Array:
+    """Planned foothold of each leg's current or next swing: at a swing stage the plan already
+    holds the touchdown point (``reference.stepping``).  (N, 4), (N, 4, 3), (4, 3) -> (4, 3)"""
+    swing = stage_flags < 0.5
+    k = jnp.argmax(swing, axis=0)
+    chosen = stage_feet[k, jnp.arange(NUM_FEET)]
+    return jnp.where(jnp.any(swing, axis=0)[:, None], chosen, fallback)
+
+
+def _cast_like(new, old):
+    # mjx.step returns int64 where put_data gave int32 under x64 (NOTES-stack: scan carry).
+    return jax.tree.map(lambda a, b: a.astype(b.dtype) if hasattr(b, "dtype") else a, new, old)
+
+
+def make_rollout(mj_model: mujoco.MjModel, config: SimConfig,
+                 srbd: SRBDParameters | None = None) -> Callable[[Trial, ControllerParams], SimLog]:
+    """``run(trial, controller) -> SimLog``: the closed loop from the "stand" keyframe.
+
+    mj_model: a HyQ scene (``model.load_model('flat')``); srbd: the MPC's SRBD parameters
+    (default: computed from ``mj_model``, so plant and MPC agree on mass and CoM).  ``run`` is
+    pure: jit it, vmap it over trials (``in_axes=(0, None)``) or over both.
+    """
+    indices = model_indices(mj_model)
+    srbd = srbd_parameters(mj_model) if srbd is None else srbd
+    slots, efc_addresses = _contact_slots(mj_model, indices)
+    mx0 = mjx.put_model(mj_model)
+    d_init = mjx.put_data(mj_model, standing_data(mj_model))
+    foot_radius = float(mj_model.geom_size[indices.foot_geoms[0], 0])
+    physics_dt = float(mj_model.opt.timestep)
+    n = config.horizon
+    robot = srbd.robot
+    dtype = robot.mass.dtype
+    model_data = ocp_lib.make_model_data(robot, n)
+    tick_dt = ocp_lib.DEFAULT_DT
+    if not np.isclose(config.wbc_every * config.wbc_per_tick * physics_dt, tick_dt):
+        raise ValueError(
+            f"wbc_every * wbc_per_tick * timestep = "
+            f"{config.wbc_every * config.wbc_per_tick * physics_dt} s must equal the stage-0 "
+            f"sampling time {tick_dt} s.")
+    wbc_dt = config.wbc_every * physics_dt
+    trunk = indices.trunk_body
+    foot_sites = jnp.asarray(indices.foot_sites)
+    up = jnp.asarray([0.0, 0.0, 1.0], dtype)
+
+    def estimate(d: mjx.Data) -> Array:
+        return srbd_state(d.qpos, d.qvel, srbd.com_in_trunk)
+
+    def plant(trial: Trial) -> mjx.Model:
+        friction = mx0.geom_friction.at[:, 0].set(trial.friction)
+        mass = mx0.body_mass.at[trunk].multiply(trial.mass_scale)
+        inertia = mx0.body_inertia.at[trunk].multiply(trial.mass_scale)
+        return mx0.replace(geom_friction=friction, body_mass=mass, body_inertia=inertia)
+
+    def run(trial: Trial, controller: ControllerParams) -> SimLog:
+        m = plant(trial)
+        gen = controller.generator
+        gait = gen.gait
+        d0 = mjx.forward(m, d_init)
+        x0 = estimate(d0)
+        feet0 = d0.site_xpos[foot_sites] - foot_radius * up
+        stage0, _ = generator.generate(x0, feet0, generator.make_command(dtype=dtype),
+                                       gait_lib.initial_state(0.0, dtype), controller.heightmap,
+                                       model_data, gen, horizon=n)
+        rti0 = rti.init_state(OCPData(model_data, controller.weights, stage0), x0)
+        zero_cmd = wbc.WBCCommand(
+            feedforward_torque=jnp.zeros(12, dtype), joint_positions=leg_joints(d0.qpos, indices),
+            joint_velocities=jnp.zeros(12, dtype), forces=jnp.zeros(12, dtype),
+            wrench=jnp.zeros(6, dtype), qp_status=jnp.int32(0), qp_iterations=jnp.int32(0))
+        flags0 = jnp.ones(NUM_FEET, dtype)
+        sites0 = d0.site_xpos[foot_sites]
+        carry0 = _Carry(d0, rti0, gait_lib.initial_state(0.0, dtype),
+                        _Feet(sites0, sites0, flags0), zero_cmd)
+
+        def physics_step(d: mjx.Data, t: Array, command: wbc.WBCCommand) -> mjx.Data:
+            q = leg_joints(d.qpos, indices)
+            qd = leg_joints(d.qvel, indices, "dof")
+            tau = wbc.total_torque(command, q, qd, controller.wbc)
+            pushing = (t >= trial.push_start) & (t < trial.push_start + trial.push_duration)
+            xfrc = d.xfrc_applied.at[trunk, :3].set(jnp.where(pushing, trial.push_force, 0.0))
+            d_next = mjx.step(m, d.replace(ctrl=tau, xfrc_applied=xfrc))
+            return _cast_like(d_next, d)
+
+        def wbc_update(carry: _Carry, j, tick_index, plan: rti.Trajectory, stage, phase,
+                       command_now):
+            t0 = tick_index * tick_dt + j * wbc_dt
+            tau_plan = j * wbc_dt
+            d = _cast_like(mjx.forward(m, carry.data), carry.data)
+            sample = wbc.sample_plan(plan.xs, plan.us, model_data.dt, tau_plan)
+            phase_now = jnp.mod(phase + tau_plan / gait.cycle_time, 1.0)
+            flags = gait_lib.contact_flags(phase_now, gait)
+            sites = d.site_xpos[foot_sites]
+            planned = _first_swing_foothold(stage.contact_flags, stage.foot_positions,
+                                            carry.feet.touchdown - foot_radius * up)
+            touchdown = jnp.where((flags < 0.5)[:, None], planned + foot_radius * up,
+                                  carry.feet.touchdown)
+            lifting = (flags < 0.5) & (carry.feet.flags > 0.5)
+            landing = (flags > 0.5) & (carry.feet.flags < 0.5)
+            anchor = jnp.where(lifting[:, None], sites,
+                               jnp.where(landing[:, None], touchdown, carry.feet.anchor))
+            elapsed = gait_lib.leg_phase(phase_now, gait) * gait.cycle_time
+            duration = gait_lib.swing_duration(gait)
+            positions, velocities = wbc.foot_references(
+                flags, anchor, anchor, touchdown, elapsed, duration, controller.wbc.swing_height)
+            ik_base = wbc.desired_base(sample.state, srbd) if config.ik_desired_base else None
+            cmd = wbc.wbc_update(controller.wbc, m, d, indices, srbd, sample, flags,
+                                 stage.contact_normals[0], wbc.FootTargets(positions, velocities),
+                                 config.wbc_qp, ik_base=ik_base)
+            measured, contact_forces = _foot_contacts(d, slots, efc_addresses,
+                                                      config.contact_threshold)
+            x = estimate(d)
+            log = dict(
+                time=t0, qpos_base=d.qpos[0:7], qvel_base=d.qvel[0:6], state=x,
+                planned_state=sample.state, command=command_now, wbc_forces=cmd.forces,
+                contact_forces=contact_forces, foot_positions=sites, contact_flags=flags,
+                measured_contacts=measured,
+                zmp_margin_wbc=metrics.zmp_margin(cmd.forces, sites, flags),
+                wbc_qp_status=cmd.qp_status,
+            )
+
+            def step(dd, i):
+                return physics_step(dd, t0 + i * physics_dt, cmd), None
+
+            d, _ = jax.lax.scan(step, d, jnp.arange(config.wbc_every))
+            nxt = carry._replace(data=d, feet=_Feet(anchor, touchdown, flags), command=cmd)
+            return nxt, log
+
+        def tick(carry: _Carry, k):
+            t = k * tick_dt
+            d = _cast_like(mjx.forward(m, carry.data), carry.data)
+            x = estimate(d)
+            feet = d.site_xpos[foot_sites] - foot_radius * up
+            measured, _ = _foot_contacts(d, slots, efc_addresses, config.contact_threshold)
+            command_now = _command_at(trial, t)
+            stage, gait_next = generator.generate(
+                x, feet, generator.Command(command_now[0:2], command_now[2]), carry.gait,
+                controller.heightmap, model_data, gen, horizon=n, measured_contacts=measured)
+            phase = jnp.mod(gait_next.phase - gen.control_period / gait.cycle_time, 1.0)
+            problem = OCPData(model_data, controller.weights, stage)
+            rti_state, result = rti.rti_step(problem, carry.rti, x, config.rti)
+            plan = result.trajectory
+
+            def inner(c, j):
+                return wbc_update(c, j, k, plan, stage, phase, command_now)
+
+            c = carry._replace(data=d)
+            c, logs = jax.lax.scan(inner, c, jnp.arange(config.wbc_per_tick))
+            logs = jax.tree.map(lambda a: a[::config.log_every], logs)
+            u0 = plan.us[0]
+            tick_log = dict(
+                tick_time=t, planned_forces=u0, planned_flags=stage.contact_flags[0],
+                planned_feet=stage.foot_positions[0],
+                zmp_margin_plan=metrics.zmp_margin(u0, stage.foot_positions[0],
+                                                   stage.contact_flags[0]),
+                rti_status=result.status, qp_iterations=result.stats.iterations,
+                gait_phase=phase,
+            )
+            c = c._replace(rti=rti.shift(rti_state), gait=gait_next)
+            return c, (logs, tick_log)
+
+        _, (logs, tick_logs) = jax.lax.scan(tick, carry0, jnp.arange(config.ticks))
+        flat = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), logs)
+        return SimLog(**flat, **tick_logs)
+
+    return run
+
+
+def summarize(log: SimLog, friction_coefficient=0.7, settle_time: float = 1.0) -> dict:
+    """Scalar checks of one trial's log (NumPy; call outside jit).
+
+    fell / fall_time (issue 5 test), mean and RMS velocity tracking after ``settle_time``,
+    base height range, friction-cone violations of the planned u_0, the WBC f^d and the
+    simulated contact forces (stance feet, max in N), ZMP margins, solver failures.
+    """
+    t = np.asarray(log.time)
+    base_z = np.asarray(log.qpos_base[:, 2])
+    quat = np.asarray(log.qpos_base[:, 3:7])
+    euler = np.asarray(matrix_to_euler(quaternion_to_matrix(jnp.asarray(quat))))
+    fell = np.asarray(metrics.fallen(jnp.asarray(base_z), jnp.asarray(euler)))
+    fall_index = int(np.argmax(fell)) if fell.any() else -1
+    state = np.asarray(log.state)
+    err = np.asarray(metrics.velocity_tracking_error(
+        jnp.asarray(state[:, 3:6]), jnp.asarray(state[:, 8]),
+        jnp.asarray(np.asarray(log.qvel_base[:, 5])), jnp.asarray(log.command)))
+    after = t >= settle_time
+    vel_h = np.asarray(metrics.horizontal_velocity(jnp.asarray(state[:, 3:6]),
+                                                   jnp.asarray(state[:, 8])))
+    viol_plan = np.asarray(metrics.friction_cone_violation(
+        jnp.asarray(log.planned_forces), jnp.asarray(log.planned_flags), friction_coefficient))
+    viol_wbc = np.asarray(metrics.friction_cone_violation(
+        jnp.asarray(log.wbc_forces), jnp.asarray(log.contact_flags), friction_coefficient))
+    viol_sim = np.asarray(metrics.friction_cone_violation(
+        jnp.asarray(log.contact_forces), jnp.asarray(log.measured_contacts), 1.0))
+    status = np.asarray(log.rti_status)
+    return {
+        "simulated_s": float(t[-1] + (t[1] - t[0] if len(t) > 1 else 0.0)),
+        "fell": bool(fell.any()),
+        "fall_time_s": float(t[fall_index]) if fall_index >= 0 else None,
+        "base_height_min": float(base_z.min()),
+        "base_height_max": float(base_z.max()),
+        "max_abs_roll": float(np.abs(euler[:, 0]).max()),
+        "max_abs_pitch": float(np.abs(euler[:, 1]).max()),
+        "mean_vx_after_settle": float(vel_h[after, 0].mean()) if after.any() else None,
+        "mean_vy_after_settle": float(vel_h[after, 1].mean()) if after.any() else None,
+        "rms_velocity_error_after_settle": (
+            [float(v) for v in np.sqrt(np.mean(err[after] ** 2, axis=0))] if after.any()
+            else None),
+        "max_cone_violation_planned_N": float(viol_plan.max()),
+        "max_cone_violation_wbc_N": float(viol_wbc.max()),
+        "max_cone_violation_simulated_mu1_N": float(viol_sim.max()),
+        "min_zmp_margin_plan_m": float(np.nanmin(np.asarray(log.zmp_margin_plan))),
+        "min_zmp_margin_wbc_m": float(np.nanmin(np.asarray(log.zmp_margin_wbc))),
+        "rti_failures": int(np.sum(status > 1)),
+        "rti_max_iterations": int(np.sum(status == 1)),
+        "mean_rti_qp_iterations": float(np.mean(np.asarray(log.qp_iterations))),
+        "wbc_qp_failures": int(np.sum(np.asarray(log.wbc_qp_status) > 1)),
+    }
+
+
+__all__ = [
+    "ControllerParams",
+    "SimConfig",
+    "SimLog",
+    "Trial",
+    "default_controller",
+    "make_rollout",
+    "make_trial",
+    "summarize",
+]
