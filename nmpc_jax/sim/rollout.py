@@ -224,7 +224,7 @@ def default_controller(mj_model: mujoco.MjModel, gait: gait_lib.GaitParams | Non
 def _contact_slots(mj_model: mujoco.MjModel, indices: ModelIndices):
     """Static contact slot and efc address of each foot in MJX's fixed contact list."""
     d = standing_data(mj_model)
-    dx = mjx.forward(mjx.put_model(mj_model), mjx.put_data(mj_model, d))
+    dx = jax.jit(mjx.forward)(mjx.put_model(mj_model), mjx.put_data(mj_model, d))
     contact = dx._impl.contact
     geom1 = np.asarray(contact.geom1)
     geom2 = np.asarray(contact.geom2)
