@@ -119,16 +119,18 @@ def linearize(ocp: OCPData, guess: Trajectory, options: RTIOptions = RTIOptions(
     model, weights, stage = ocp_lib.stage_slices(ocp)
 
     def one_stage(x, u, x_next, m, w, s):
+        # Each function returns its value as auxiliary output, so the (implicit) step and the
+        # residual are evaluated once, not once more beside their Jacobians.
         def f(x_, u_):
-            return ocp_lib.step(x_, u_, m, s, options.integrator, options.newton_iterations)
+            x_next_ = ocp_lib.step(x_, u_, m, s, options.integrator, options.newton_iterations)
+            return x_next_, x_next_
 
         def res(x_, u_):
-            return ocp_lib.stage_residual(x_, u_, m, s)
+            r_ = ocp_lib.stage_residual(x_, u_, m, s)
+            return r_, r_
 
-        x_plus = f(x, u)
-        a_mat, b_mat = jax.jacfwd(f, argnums=(0, 1))(x, u)
-        r = res(x, u)
-        jx, ju = jax.jacfwd(res, argnums=(0, 1))(x, u)
+        (a_mat, b_mat), x_plus = jax.jacfwd(f, argnums=(0, 1), has_aux=True)(x, u)
+        (jx, ju), r = jax.jacfwd(res, argnums=(0, 1), has_aux=True)(x, u)
         wr = ocp_lib.stage_residual_weights(w, s)
         wjx, wju = 2.0 * wr[:, None] * jx, 2.0 * wr[:, None] * ju
         g_mat, h = ocp_lib.constraint_matrices(s)

@@ -203,3 +203,19 @@ def test_nan_in_batch_is_isolated():
         assert int(a.stats.iterations) == int(b.stats.iterations)
         for name in QPIterate._fields:
             assert _rel(getattr(a.iterate, name), getattr(b.iterate, name)) <= 1e-12, name
+
+
+def test_unconstrained_qp_and_riccati_match_dense_kkt():
+    """nc = 0: the IPM reduces to one Riccati solve; both it and ``riccati.solve_lq`` equal the
+    dense KKT solution of the equality-constrained problem."""
+    from nmpc_jax.qp import riccati
+
+    qp, _ = _case((6, 5, 3, 4), False)
+    qp = qp._replace(C=qp.C[:, :0], D=qp.D[:, :0], d=qp.d[:, :0])
+    xs, us, pi, _ = cq.solve_eq_qp_dense(qp)
+    sol = _solve(qp, options=OPTIONS)
+    assert int(sol.status) == Status.SUCCESS
+    assert _rel(sol.iterate.x, xs) <= 1e-10 and _rel(sol.iterate.u, us) <= 1e-10
+    assert _rel(sol.iterate.pi, pi) <= 1e-9
+    rx, ru, rpi, _ = riccati.solve_lq(qp.Q, qp.S, qp.R, qp.q, qp.r, qp.A, qp.B, qp.b, qp.x0)
+    assert _rel(rx, xs) <= 1e-10 and _rel(ru, us) <= 1e-10 and _rel(rpi, pi) <= 1e-9

@@ -152,6 +152,8 @@ def _measure(qp: OCPQP, st: _Stacked, it: QPIterate, unroll: int):
 
 def _max_step(v: Array, dv: Array) -> Array:
     """Largest alpha in (0, 1] with v + alpha dv >= 0 (v > 0)."""
+    if v.size == 0:
+        return jnp.ones((), v.dtype)
     ratio = jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
     return jnp.minimum(1.0, jnp.min(ratio))
 
@@ -298,9 +300,11 @@ def solve_qp(
         )
         factor_ok = jnp.all(jnp.isfinite(factor.L_inv))
         new_ok = _all_finite(new)
-        diverged = (jnp.max(new.lam) > options.infeasibility_threshold * dual_scale) | (
-            jnp.max(new.s) > options.infeasibility_threshold * primal_scale
-        )
+        diverged = jnp.asarray(False)
+        if nc_total:
+            diverged = (jnp.max(new.lam) > options.infeasibility_threshold * dual_scale) | (
+                jnp.max(new.s) > options.infeasibility_threshold * primal_scale
+            )
         fail = jnp.where(
             ~factor_ok,
             jnp.int32(Status.NOT_POSITIVE_DEFINITE),
