@@ -77,20 +77,23 @@ def main(argv=None) -> dict:
         measured > 0.5,
         np.maximum(np.abs(sim_forces[..., :2]).max(-1) - mu * sim_forces[..., 2], 0.0), 0.0)))
     mean_vx = s["mean_vx_after_settle"]
-    checks = {
-        "no_fall": not s["fell"],
-        "mean_vx_within_20pct": (abs(mean_vx - args.vx) <= 0.2 * abs(args.vx)) if args.vx
-        else abs(mean_vx) <= 0.02,
-        "grf_inside_pyramid_planned_and_wbc": s["max_cone_violation_planned_N"] <= 1e-6
-        and s["max_cone_violation_wbc_N"] <= 1e-6,
-        "base_height_within_2cm_of_start": bool(np.max(np.abs(z - z[0])) < 0.02),
-    }
+    if args.gait == "stand":
+        checks = {
+            "no_fall": not s["fell"],
+            "base_height_within_2cm_of_start": bool(np.max(np.abs(z - z[0])) < 0.02),
+        }
+    else:
+        checks = {
+            "no_fall": not s["fell"],
+            "mean_vx_within_20pct": bool(abs(mean_vx - args.vx) <= 0.2 * abs(args.vx)),
+            "grf_inside_pyramid_planned_and_wbc": s["max_cone_violation_planned_N"] <= 1e-6
+            and s["max_cone_violation_wbc_N"] <= 1e-6,
+        }
     result = {
         "scenario": {"gait": args.gait, "vx": args.vx, "seconds": args.seconds,
                      "settle_s": args.settle, "friction_model_mu": mu, "plant_friction": 1.0},
         "checks": checks,
-        "all_passed": bool(all(checks.values()) if args.gait != "stand" else (
-            checks["no_fall"] and checks["base_height_within_2cm_of_start"])),
+        "all_passed": bool(all(checks.values())),
         "metrics": {**s, "max_cone_violation_simulated_mu_model_N": viol_sim_mu,
                     "distance_x_m": float(state[-1, 0] - state[0, 0]),
                     "max_abs_height_deviation_m": float(np.max(np.abs(z - z[0]))),

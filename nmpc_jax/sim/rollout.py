@@ -14,7 +14,8 @@ One control tick at time t_k:
   3. ten WBC updates at t_k + 4 ms j: the plan is re-sampled (``wbc.sample_plan``), the contact
      flags come from the (re-synchronised) gait counter at that instant, swing feet follow (19)
      from their lift-off point to the planned foothold (plus the foot radius), stance feet are
-     held at the point where their swing ended; the IK uses the desired trunk pose of the plan
+     held where they were first detected in contact (until then: at the planned foothold);
+     the IK uses the desired trunk pose of the plan
      (``wbc.desired_base``) by default (see ``SimConfig.ik_desired_base``);
   4. four physics steps per WBC update with tau = tau* + PD, and the external push.
 
@@ -189,6 +190,7 @@ class _Feet(NamedTuple):
     anchor: Array  # lift-off point of a swing / held point of a stance (4, 3)
     touchdown: Array  # current swing target (4, 3)
     flags: Array  # flags of the previous WBC update (4,)
+    anchored: Array  # 1 once a stance foot has been held where it touched down (4,)
 
 
 class _Carry(NamedTuple):
@@ -338,7 +340,7 @@ def make_rollout(mj_model: mujoco.MjModel, config: SimConfig,
         flags0 = jnp.ones(NUM_FEET, dtype)
         sites0 = d0.site_xpos[foot_sites]
         carry0 = _Carry(d0, rti0, gait_lib.initial_state(0.0, dtype),
-                        _Feet(sites0, sites0, flags0), zero_cmd)
+                        _Feet(sites0, sites0, flags0, flags0), zero_cmd)
 
         def physics_step(d: mjx.Data, t: Array, command: wbc.WBCCommand) -> mjx.Data:
             q = leg_joints(d.qpos, indices)
@@ -362,20 +364,29 @@ def make_rollout(mj_model: mujoco.MjModel, config: SimConfig,
                                             carry.feet.touchdown - foot_radius * up)
             touchdown = jnp.where((flags < 0.5)[:, None], planned + foot_radius * up,
                                   carry.feet.touchdown)
+            measured, contact_forces = _foot_contacts(d, slots, efc_addresses,
+                                                      config.contact_threshold)
+            # A swing starts from where the foot is; a stance foot is held where it actually
+            # touched down (x-y of the foot when first detected, z of the planned foothold):
+            # holding it at the planned foothold instead makes the stance PD push the trunk by
+            # the touchdown error (1-3 cm, ~30 N per leg).  Until it is detected, a planned
+            # stance foot keeps moving to the planned foothold (late touchdown).
             lifting = (flags < 0.5) & (carry.feet.flags > 0.5)
-            landing = (flags > 0.5) & (carry.feet.flags < 0.5)
+            landing = (flags > 0.5) & (measured > 0.5) & (carry.feet.anchored < 0.5)
+            landed_at = jnp.concatenate([sites[:, :2], touchdown[:, 2:]], axis=1)
             anchor = jnp.where(lifting[:, None], sites,
-                               jnp.where(landing[:, None], touchdown, carry.feet.anchor))
+                               jnp.where(landing[:, None], landed_at, carry.feet.anchor))
+            anchored = jnp.where(lifting, 0.0, jnp.where(landing, 1.0, carry.feet.anchored))
+            stance_target = jnp.where((anchored > 0.5)[:, None], anchor, touchdown)
             elapsed = gait_lib.leg_phase(phase_now, gait) * gait.cycle_time
             duration = gait_lib.swing_duration(gait)
             positions, velocities = wbc.foot_references(
-                flags, anchor, anchor, touchdown, elapsed, duration, controller.wbc.swing_height)
+                flags, stance_target, anchor, touchdown, elapsed, duration,
+                controller.wbc.swing_height)
             ik_base = wbc.desired_base(sample.state, srbd) if config.ik_desired_base else None
             cmd = wbc.wbc_update(controller.wbc, m, d, indices, srbd, sample, flags,
                                  stage.contact_normals[0], wbc.FootTargets(positions, velocities),
                                  config.wbc_qp, ik_base=ik_base)
-            measured, contact_forces = _foot_contacts(d, slots, efc_addresses,
-                                                      config.contact_threshold)
             x = estimate(d)
             log = dict(
                 time=t0, qpos_base=d.qpos[0:7], qvel_base=d.qvel[0:6], state=x,
@@ -390,7 +401,8 @@ def make_rollout(mj_model: mujoco.MjModel, config: SimConfig,
                 return physics_step(dd, t0 + i * physics_dt, cmd), None
 
             d, _ = jax.lax.scan(step, d, jnp.arange(config.wbc_every))
-            nxt = carry._replace(data=d, feet=_Feet(anchor, touchdown, flags), command=cmd)
+            nxt = carry._replace(data=d, feet=_Feet(anchor, touchdown, flags, anchored),
+                                 command=cmd)
             return nxt, log
 
         def tick(carry: _Carry, k):
