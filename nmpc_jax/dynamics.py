@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from nmpc_jax.precision import full_precision
 from nmpc_jax.rotations import euler_rates_from_body_omega, rotation_matrix
 from nmpc_jax.types import Array, RobotParams
 
@@ -18,6 +19,7 @@ def inverse_3x3(m: Array) -> Array:
     return cof / jnp.dot(m[0], cof[:, 0])
 
 
+@full_precision
 def srbd_dynamics(
     x: Array, u: Array, foot_positions: Array, contact_flags: Array, params: RobotParams
 ) -> Array:

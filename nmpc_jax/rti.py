@@ -21,6 +21,7 @@ import jax.numpy as jnp
 
 from nmpc_jax import ocp as ocp_lib
 from nmpc_jax.integrators import Integrator
+from nmpc_jax.precision import full_precision
 from nmpc_jax.qp import IPMOptions, OCPQP, QPIterate, solve_qp
 from nmpc_jax.qp.ipm import default_tolerance
 from nmpc_jax.types import NC, NU, NX, Array, OCPData, SolverStats, Status, Trajectory
@@ -114,6 +115,7 @@ def init_state(ocp: OCPData, x0: Array, trajectory: Trajectory | None = None) ->
     return RTIState(trajectory=trajectory, qp_iterate=_zero_iterate(n, dtype))
 
 
+@full_precision
 def linearize(ocp: OCPData, guess: Trajectory, options: RTIOptions = RTIOptions()) -> OCPQP:
     """The QP (20)-(21) at the linearisation point ``guess`` (``x0`` left at zero)."""
     model, weights, stage = ocp_lib.stage_slices(ocp)

@@ -23,6 +23,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from nmpc_jax.precision import full_precision
 from nmpc_jax.qp import riccati
 from nmpc_jax.qp.types import OCPQP, QPIterate, QPSolution
 from nmpc_jax.types import Array, SolverStats, Status
@@ -195,6 +196,7 @@ def initial_iterate(qp: OCPQP, warm_start: QPIterate | None, floor: float) -> QP
     return QPIterate(x=x, u=warm_start.u, pi=warm_start.pi, lam=lam, s=s)
 
 
+@full_precision
 def solve_qp(
     qp: OCPQP, warm_start: QPIterate | None = None, options: IPMOptions = IPMOptions()
 ) -> QPSolution:
