@@ -8,6 +8,7 @@ with the controller's mu; simulated contact forces reported).  Writes a PNG and 
 
     python sims/flat_walk.py --out outputs                 # crawl, 0.1 m/s, 10 s
     python sims/flat_walk.py --gait stand --vx 0 --seconds 5 --out outputs   # standing check
+    python sims/flat_walk.py --push 0 200 0 --seconds 6 --tag _push --out outputs  # Fig. 12
 """
 
 from __future__ import annotations
@@ -47,6 +48,13 @@ def main(argv=None) -> dict:
                         help="start of the window of the mean-velocity check [s]")
     parser.add_argument("--start-delay", type=float, default=0.2,
                         help="the command is 0 before this time [s]")
+    parser.add_argument("--push", type=float, nargs=3, default=(0.0, 0.0, 0.0),
+                        metavar=("FX", "FY", "FZ"), help="push on the trunk, world frame [N]")
+    parser.add_argument("--push-start", type=float, default=2.0, help="[s]")
+    parser.add_argument("--push-duration", type=float, default=1.0, help="[s]")
+    parser.add_argument("--force-z-weight-scale", type=float, default=1.0,
+                        help="factor on R_z of Table 2 (Fig. 12 lowers it 100x)")
+    parser.add_argument("--tag", default="", help="suffix of the output file names")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("outputs"))
     args = parser.parse_args(argv)
     if args.seconds <= args.settle:
@@ -56,8 +64,13 @@ def main(argv=None) -> dict:
     ticks = int(round(args.seconds / 0.04))
     run = jax.jit(rollout.make_rollout(m, rollout.SimConfig(ticks=ticks, log_every=1)))
     controller = rollout.default_controller(m, GAITS[args.gait]())
+    force_weight = controller.weights.force
+    controller = controller._replace(weights=controller.weights._replace(
+        force=force_weight.at[:, 2::3].multiply(args.force_z_weight_scale)))
     trial = rollout.make_trial(((0.0, 0.0, 0.0), (args.vx, 0.0, 0.0)),
-                               command_times=(0.0, args.start_delay))
+                               command_times=(0.0, args.start_delay), push_force=args.push,
+                               push_start=args.push_start,
+                               push_duration=args.push_duration if any(args.push) else 0.0)
     start = time.perf_counter()
     compiled = run.lower(trial, controller).compile()
     compile_s = time.perf_counter() - start
@@ -91,7 +104,10 @@ def main(argv=None) -> dict:
         }
     result = {
         "scenario": {"gait": args.gait, "vx": args.vx, "seconds": args.seconds,
-                     "settle_s": args.settle, "friction_model_mu": mu, "plant_friction": 1.0},
+                     "settle_s": args.settle, "friction_model_mu": mu, "plant_friction": 1.0,
+                     "push_N": list(args.push), "push_start_s": args.push_start,
+                     "push_duration_s": args.push_duration,
+                     "force_z_weight_scale": args.force_z_weight_scale},
         "checks": checks,
         "all_passed": bool(all(checks.values())),
         "metrics": {**s, "max_cone_violation_simulated_mu_model_N": viol_sim_mu,
@@ -146,7 +162,7 @@ def main(argv=None) -> dict:
     fig.suptitle(f"HyQ in MJX, NMPC + WBC, {args.gait}, v_x = {args.vx} m/s "
                  f"(mean {mean_vx:.3f} after {args.settle} s), fell: {s['fell']}")
     fig.tight_layout()
-    stem = f"flat_walk_{args.gait}"
+    stem = f"flat_walk_{args.gait}{args.tag}"
     png = args.out / f"{stem}.png"
     fig.savefig(png, dpi=100)
     (args.out / f"{stem}.json").write_text(json.dumps(result, indent=2))

@@ -10,6 +10,7 @@ import itertools
 import jax
 import jax.numpy as jnp
 
+from nmpc_jax.rotations import contact_frame
 from nmpc_jax.types import NUM_FEET, Array
 
 # Issue 5: "no fall (base height > 0.35 m, |roll|, |pitch| < 0.5 rad)".
@@ -122,23 +123,19 @@ def friction_cone_violation(forces: Array, contact_flags: Array, friction_coeffi
                             normals: Array | None = None) -> Array:
     """Largest violation of the friction pyramid (7) per foot [N]; 0 inside.
 
-    max(|f_x'| - mu f_n, |f_y'| - mu f_n, -f_n, 0) in a contact frame (normal n; tangents from
-    ``rotations.contact_frame`` conventions: x' perpendicular to world y, see below), for
-    stance feet; 0 for swing feet.  forces (..., 12) world, contact_flags (..., 4),
-    friction_coefficient broadcastable to (..., 4), normals (..., 4, 3) (default world z).
+    max(|f_t1| - mu f_n, |f_t2| - mu f_n, -f_n, 0) in the contact frame K of
+    ``rotations.contact_frame`` (the frame of the OCP's constraints) for stance feet, 0 for swing
+    feet.  forces (..., 12) world, contact_flags (..., 4), friction_coefficient broadcastable to
+    (..., 4), normals (..., 4, 3) (default world z).
     """
     f = jnp.reshape(forces, forces.shape[:-1] + (NUM_FEET, 3))
     if normals is None:
         normals = jnp.zeros_like(f).at[..., 2].set(1.0)
-    ey = jnp.zeros_like(normals).at[..., 1].set(1.0)
-    tx = jnp.cross(ey, normals)
-    tx = tx / jnp.linalg.norm(tx, axis=-1, keepdims=True)
-    ty = jnp.cross(normals, tx)
-    fn = jnp.sum(f * normals, -1)
-    fx = jnp.abs(jnp.sum(f * tx, -1))
-    fy = jnp.abs(jnp.sum(f * ty, -1))
+    local = jnp.einsum("...ji,...j->...i", contact_frame(normals), f)  # K^T f
+    fn = local[..., 2]
     mu = friction_coefficient
-    v = jnp.maximum(jnp.maximum(fx - mu * fn, fy - mu * fn), jnp.maximum(-fn, 0.0))
+    v = jnp.maximum(jnp.maximum(jnp.abs(local[..., 0]) - mu * fn, jnp.abs(local[..., 1]) - mu * fn),
+                    jnp.maximum(-fn, 0.0))
     return jnp.where(contact_flags > 0.5, v, 0.0)
 
 

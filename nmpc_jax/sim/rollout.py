@@ -346,6 +346,9 @@ def make_rollout(mj_model: mujoco.MjModel, config: SimConfig,
             q = leg_joints(d.qpos, indices)
             qd = leg_joints(d.qvel, indices, "dof")
             tau = wbc.total_torque(command, q, qd, controller.wbc)
+            # After a fall the IK targets can be out of reach (NaN); zero torque keeps the
+            # simulation finite so the rest of the log (and the batch) stays readable.
+            tau = jnp.where(jnp.isfinite(tau), tau, 0.0)
             pushing = (t >= trial.push_start) & (t < trial.push_start + trial.push_duration)
             xfrc = d.xfrc_applied.at[trunk, :3].set(jnp.where(pushing, trial.push_force, 0.0))
             d_next = mjx.step(m, d.replace(ctrl=tau, xfrc_applied=xfrc))
