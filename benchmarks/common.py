@@ -79,15 +79,15 @@ def _git() -> dict:
     def run(*args):
         out = subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True, text=True,
                              timeout=10)
-        return out.stdout.strip() if out.returncode == 0 else None
+        return out.stdout if out.returncode == 0 else None
 
     try:
         commit = run("rev-parse", "HEAD")
         status = run("status", "--porcelain", "--untracked-files=no")
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "modified": None}
-    modified = [line[3:] for line in status.splitlines()] if status else []
-    return {"commit": commit, "modified": modified}
+    modified = [line[3:] for line in status.splitlines() if line.strip()] if status else []
+    return {"commit": commit.strip() if commit else None, "modified": modified}
 
 
 def machine_info() -> dict:
@@ -296,6 +296,7 @@ class ClosedLoop:
                 "tick": t, "prepare_s": t_prepare, "feedback_s": t_feedback,
                 "rti_step_s": t_step, "qp_iterations": int(result.stats.iterations),
                 "status": int(result.status), "vx": float(x[3]),
+                "load_1min": os.getloadavg()[0],
             }
             if on_tick is not None:
                 on_tick(Tick(t, ocp64, ocp, state, x0, x, result), record)

@@ -48,6 +48,7 @@ def run_one(N: int, dtype: str, config: LatencyConfig, progress: bool = True) ->
         "qp_iterations": common.summarize(col("qp_iterations")),
         "rti_status": common.status_counts(col("status")),
         "mean_vx": float(np.mean(col("vx"))),
+        "load_1min": common.summarize(col("load_1min")),
     }
     if config.sqp:
         out.update(

@@ -138,7 +138,8 @@ def run(config: PeersConfig, progress: bool = True) -> dict:
                    "options": common.ipm_options_dict(options), "dtype": "float64"},
         "results": [{"N": config.N, "ticks": len(records), "solvers": solvers,
                      "agreement": agreement, "ratios": ratios,
-                     "host_copy_us": us("host_copy_s")}],
+                     "host_copy_us": us("host_copy_s"),
+                     "load_1min": common.summarize(col("load_1min"))}],
     }
 
 
