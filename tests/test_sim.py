@@ -121,6 +121,11 @@ def test_friction_cone_violation_and_fall_flags():
                           jnp.asarray([[0, 0, 3.0], [0, 0, 0], [0.51, 0, 0], [0, -0.6, 0]]))
     assert fell.tolist() == [False, True, True, True]
     assert int(metrics.first_fall_index(fell)) == 1
+    feet = jnp.zeros((3, 4, 3)).at[1, 0, 0].set(0.01).at[2, 0, 0].set(0.04).at[2, 1, 1].set(0.5)
+    contacts = jnp.ones((3, 4)).at[2, 1].set(0.0)
+    slip = metrics.foot_slip(feet, contacts)
+    np.testing.assert_allclose(slip[:, 0], [0.01, 0.03], atol=1e-12)
+    np.testing.assert_allclose(slip[:, 1], [0.0, 0.0])  # RF lifted off: not slip
 
 
 @pytest.mark.slow

@@ -139,6 +139,15 @@ def friction_cone_violation(forces: Array, contact_flags: Array, friction_coeffi
     return jnp.where(contact_flags > 0.5, v, 0.0)
 
 
+def foot_slip(foot_positions: Array, contacts: Array) -> Array:
+    """Horizontal displacement of each foot between consecutive samples in which it is in
+    contact at both [m]; 0 otherwise.  foot_positions (T, 4, 3), contacts (T, 4) -> (T - 1, 4)
+    """
+    step = jnp.linalg.norm(jnp.diff(foot_positions[..., :2], axis=0), axis=-1)
+    both = (contacts[1:] > 0.5) & (contacts[:-1] > 0.5)
+    return jnp.where(both, step, 0.0)
+
+
 batched_zmp_margin = jax.vmap(zmp_margin)
 
 __all__ = [
@@ -147,6 +156,7 @@ __all__ = [
     "batched_zmp_margin",
     "fallen",
     "first_fall_index",
+    "foot_slip",
     "friction_cone_violation",
     "horizontal_velocity",
     "polygon_margin",

@@ -453,7 +453,8 @@ def summarize(log: SimLog, friction_coefficient=0.7, settle_time: float = 1.0) -
 
     fell / fall_time (issue 5 test), mean and RMS velocity tracking after ``settle_time``,
     base height range, friction-cone violations of the planned u_0, the WBC f^d and the
-    simulated contact forces (stance feet, max in N), ZMP margins, solver failures.
+    simulated contact forces (stance feet, max in N), ZMP margins, solver failures, foot slip
+    (horizontal motion of feet detected in contact, per leg, summed over the run).
     """
     t = np.asarray(log.time)
     base_z = np.asarray(log.qpos_base[:, 2])
@@ -475,6 +476,8 @@ def summarize(log: SimLog, friction_coefficient=0.7, settle_time: float = 1.0) -
     viol_sim = np.asarray(metrics.friction_cone_violation(
         jnp.asarray(log.contact_forces), jnp.asarray(log.measured_contacts), 1.0))
     status = np.asarray(log.rti_status)
+    slip = np.asarray(metrics.foot_slip(jnp.asarray(log.foot_positions),
+                                        jnp.asarray(log.measured_contacts)))
     return {
         "simulated_s": float(t[-1] + (t[1] - t[0] if len(t) > 1 else 0.0)),
         "fell": bool(fell.any()),
@@ -497,6 +500,8 @@ def summarize(log: SimLog, friction_coefficient=0.7, settle_time: float = 1.0) -
         "rti_max_iterations": int(np.sum(status == 1)),
         "mean_rti_qp_iterations": float(np.mean(np.asarray(log.qp_iterations))),
         "wbc_qp_failures": int(np.sum(np.asarray(log.wbc_qp_status) > 1)),
+        "foot_slip_total_m": [float(v) for v in slip.sum(axis=0)],
+        "foot_slip_max_per_sample_m": float(slip.max()) if slip.size else 0.0,
     }
 
 
