@@ -358,7 +358,7 @@ def make_rollout(mj_model: mujoco.MjModel, config: SimConfig,
                        command_now):
             t0 = tick_index * tick_dt + j * wbc_dt
             tau_plan = j * wbc_dt
-            d = _cast_like(mjx.forward(m, carry.data), carry.data)
+            d = carry.data
             sample = wbc.sample_plan(plan.xs, plan.us, model_data.dt, tau_plan)
             phase_now = jnp.mod(phase + tau_plan / gait.cycle_time, 1.0)
             flags = gait_lib.contact_flags(phase_now, gait)
@@ -404,13 +404,15 @@ def make_rollout(mj_model: mujoco.MjModel, config: SimConfig,
                 return physics_step(dd, t0 + i * physics_dt, cmd), None
 
             d, _ = jax.lax.scan(step, d, jnp.arange(config.wbc_every))
+            # Kinematics, bias forces and contacts of the new state for the next update / tick.
+            d = _cast_like(mjx.forward(m, d), d)
             nxt = carry._replace(data=d, feet=_Feet(anchor, touchdown, flags, anchored),
                                  command=cmd)
             return nxt, log
 
         def tick(carry: _Carry, k):
             t = k * tick_dt
-            d = _cast_like(mjx.forward(m, carry.data), carry.data)
+            d = carry.data  # forwarded at the end of the last WBC update
             x = estimate(d)
             feet = d.site_xpos[foot_sites] - foot_radius * up
             measured, _ = _foot_contacts(d, slots, efc_addresses, config.contact_threshold)
@@ -426,8 +428,7 @@ def make_rollout(mj_model: mujoco.MjModel, config: SimConfig,
             def inner(c, j):
                 return wbc_update(c, j, k, plan, stage, phase, command_now)
 
-            c = carry._replace(data=d)
-            c, logs = jax.lax.scan(inner, c, jnp.arange(config.wbc_per_tick))
+            c, logs = jax.lax.scan(inner, carry, jnp.arange(config.wbc_per_tick))
             logs = jax.tree.map(lambda a: a[::config.log_every], logs)
             u0 = plan.us[0]
             tick_log = dict(
