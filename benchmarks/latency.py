@@ -50,6 +50,10 @@ def run_one(N: int, dtype: str, config: LatencyConfig, progress: bool = True) ->
         "mean_vx": float(np.mean(col("vx"))),
         "load_1min": common.summarize(col("load_1min")),
     }
+    raw = ["prepare_s", "feedback_s", "rti_step_s", "qp_iterations", "status"]
+    if config.sqp:
+        raw += ["sqp_s", "sqp_iterations", "sqp_qp_iterations"]
+    out["per_tick"] = {key: col(key) for key in raw}
     if config.sqp:
         out.update(
             sqp_us=common.summarize(col("sqp_s"), 1e6),

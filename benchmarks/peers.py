@@ -132,6 +132,10 @@ def run(config: PeersConfig, progress: bool = True) -> dict:
         agreement["ipopt_vs_sqp_us"] = common.summarize(col("ipopt_vs_sqp_us"))
         ratios["ipopt / nmpc_jax_sqp"] = (solvers["ipopt"]["time_us"]["median"]
                                           / solvers["nmpc_jax_sqp"]["time_us"]["median"])
+    raw = ["prepare_s", "feedback_s", "rti_step_s", "qp_iterations", "sqp_s", "sqp_iterations",
+           "hpipm_prepare_s", "hpipm_feedback_s", "hpipm_solver_s", "hpipm_iterations"]
+    if ipopt is not None:
+        raw += ["ipopt_s", "ipopt_iterations"]
     return {
         "benchmark": "peers",
         "config": {**dataclasses.asdict(config), "scenario": common.SCENARIO,
@@ -139,7 +143,8 @@ def run(config: PeersConfig, progress: bool = True) -> dict:
         "results": [{"N": config.N, "ticks": len(records), "solvers": solvers,
                      "agreement": agreement, "ratios": ratios,
                      "host_copy_us": us("host_copy_s"),
-                     "load_1min": common.summarize(col("load_1min"))}],
+                     "load_1min": common.summarize(col("load_1min")),
+                     "per_tick": {key: col(key) for key in raw}}],
     }
 
 

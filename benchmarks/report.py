@@ -12,6 +12,24 @@ def _f(x, digits: int = 0) -> str:
     return str(x)
 
 
+def _solver_flags(config: dict) -> str:
+    """CLI flags for solver options that differ from the defaults of the run's code."""
+    from benchmarks.common import SolverConfig
+
+    base, used = SolverConfig(), config.get("solver", {})
+    flags = []
+    for field, flag in (("newton_iterations", "--newton-iterations"),
+                        ("qp_max_iterations", "--qp-max-iterations"),
+                        ("qp_tolerance", "--qp-tolerance"), ("unroll", "--unroll")):
+        if field in used and used[field] != getattr(base, field):
+            flags.append(f"{flag} {used[field]}")
+    return "".join(" " + f for f in flags)
+
+
+def _device_flag(r: dict) -> str:
+    return " --device gpu" if r["machine"]["backend"] == "gpu" else ""
+
+
 def _machine(m: dict) -> str:
     load = m.get("load_average", [None])[0]
     end = m.get("load_average_end", [None])[0]
@@ -21,10 +39,14 @@ def _machine(m: dict) -> str:
 
 
 def _latency(r: dict) -> list[str]:
+    c = r["config"]
     lines = ["| N | dtype | prepare µs | feedback µs | RTI step µs (min–max) | QP it. (max) | "
-             "SQP µs (min–max) | SQP it. | RTI status |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "SQP µs (min–max) | SQP it. | RTI status | row's command |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for x in r["results"]:
+        cmd = (f"nmpc-bench latency{_device_flag(r)} --N {x['N']} --dtype {x['dtype']} "
+               f"--ticks {c['ticks']} --warmup {c['warmup']}"
+               f"{'' if c['sqp'] else ' --no-sqp'}{_solver_flags(c)}")
         s = x["rti_step_us"]
         sqp = x.get("sqp_us")
         sqp_cell = "–" if not sqp else (f"{_f(sqp['median'])} ({_f(sqp['min'])}–"
@@ -35,15 +57,26 @@ def _latency(r: dict) -> list[str]:
             f"{_f(x['feedback_us']['median'])} | {_f(s['median'])} ({_f(s['min'])}–"
             f"{_f(s['max'])}) | {_f(x['qp_iterations']['median'])} "
             f"({x['qp_iterations']['max']:.0f}) | {sqp_cell} | {_f(sqp_it)} | "
-            f"{', '.join(f'{k} {v}' for k, v in x['rti_status'].items())} |")
+            f"{', '.join(f'{k} {v}' for k, v in x['rti_status'].items())} | `{cmd}` |")
     return lines
 
 
 def _throughput(r: dict) -> list[str]:
+    c = r["config"]
     lines = ["| N | dtype | batch | status | RTI steps/s | µs per robot-step | QP it. max | "
-             "peak memory MiB | program MiB |", "|---|---|---|---|---|---|---|---|---|"]
+             "peak MiB (GPU: device; CPU: process RSS so far) | program MiB | row's command |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for res in r["results"]:
+        previous = None
         for b in res["batches"]:
+            # A time-budget skip is predicted from the batch before it: both go in its command.
+            batches = (f"{previous} {b['batch']}" if b.get("status") == "skipped_time" and previous
+                       else str(b["batch"]))
+            cmd = (f"nmpc-bench throughput{_device_flag(r)} --N {res['N']} --dtype "
+                   f"{res['dtype']} --batch {batches}{_solver_flags(c)}")
+            previous = b["batch"]
+            if c["max_call_s"] != 60.0:
+                cmd += f" --max-call-seconds {c['max_call_s']:g}"
             mem = b.get("memory", {})
             peak = mem.get("device_peak_bytes") or mem.get("host_peak_rss_bytes")
             est = b.get("memory_estimate_bytes")
@@ -52,21 +85,26 @@ def _throughput(r: dict) -> list[str]:
                 f"{_f(b.get('steps_per_s'))} | {_f(b.get('us_per_robot_step'), 1)} | "
                 f"{_f(b.get('qp_iterations_max'))} | "
                 f"{'–' if peak is None else _f(peak / 2**20)} | "
-                f"{'–' if est is None else _f(est / 2**20)} |")
+                f"{'–' if est is None else _f(est / 2**20)} | `{cmd}` |")
     return lines
 
 
 def _compile(r: dict) -> list[str]:
+    c = r["config"]
     lines = ["| target | N | dtype | cold lower s | cold compile s | cold total s | "
-             "cached lower s | cached compile s | cached total s | repeats |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "cached lower s | cached compile s | cached total s | repeats | row's command |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for x in r["results"]:
         g = lambda k: _f(x[k]["median"], 2)  # noqa: E731
+        cmd = (f"nmpc-bench compile{_device_flag(r)} --N {x['N']} --dtype {x['dtype']} "
+               f"--target {x['target']} --repeats {c['repeats']}{_solver_flags(c)}")
+        if x["target"] == "closed_loop":
+            cmd += f" --closed-loop-ticks {c['closed_loop_ticks']}"
         lines.append(
             f"| {x['target']} | {x['N']} | {x['dtype']} | {g('cold_lower_s')} | "
             f"{g('cold_compile_s')} | {g('cold_lower_plus_compile_s')} | {g('cached_lower_s')} | "
             f"{g('cached_compile_s')} | {g('cached_lower_plus_compile_s')} | "
-            f"{x['cold_lower_s']['n']} |")
+            f"{x['cold_lower_s']['n']} | `{cmd}` |")
     return lines
 
 
