@@ -10,6 +10,10 @@ inside the worker, after its inputs are built:
   lower_s:    jax.jit(f).lower(*args)   (tracing and lowering to StableHLO)
   compile_s:  lowered.compile()         (XLA, or the cache read)
   first_run_s: the first call of the compiled program
+  cost_analysis: XLA's static count of flops and bytes accessed.  XLA counts a loop body once
+               whatever its trip count, so for programs with loops (the IPM, the Riccati scans,
+               the closed loop) these are per-iteration floors, not totals; ``prepare``
+               (vectorised over the stages) has none.
 
 Targets: ``rti_step`` (jit(rti.rti_step)), ``prepare``, ``feedback``, ``sqp`` (jit(solve_sqp)),
 ``closed_loop`` (jit(closed_loop.simulate_srbd) with ``closed_loop_ticks`` ticks).
@@ -97,11 +101,15 @@ def worker(target: str, N: int, dtype: str, cache_dir: str | None, closed_loop_t
     t2 = time.perf_counter()
     jax.block_until_ready(compiled(*args))
     t3 = time.perf_counter()
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else (cost or {})
     return {
         "target": target, "N": N, "dtype": dtype, "lower_s": t1 - t0, "compile_s": t2 - t1,
         "lower_plus_compile_s": t2 - t0, "first_run_s": t3 - t2,
         "cache_entries_before": entries_before,
         "cache_entries_after": len(os.listdir(cache_dir)) if cache_dir else None,
+        "cost_analysis": {k: float(cost[k]) for k in ("flops", "bytes accessed", "transcendentals")
+                          if k in cost},
     }
 
 
@@ -142,7 +150,7 @@ def run(config: CompileConfig, progress: bool = True, device: str | None = None)
                 warm.append(_spawn(target, config, cache, device))
                 bar.update(note=f"{target} cached {warm[-1]['lower_plus_compile_s']:.1f}s")
         row = {"target": target, "N": config.N, "dtype": config.dtype,
-               "cold_runs": cold, "cached_runs": warm}
+               "cost_analysis": cold[0]["cost_analysis"], "cold_runs": cold, "cached_runs": warm}
         for name, runs in (("cold", cold), ("cached", warm)):
             for key in ("lower_s", "compile_s", "lower_plus_compile_s", "first_run_s"):
                 row[f"{name}_{key}"] = common.summarize([r[key] for r in runs])

@@ -92,8 +92,9 @@ def _throughput(r: dict) -> list[str]:
 def _compile(r: dict) -> list[str]:
     c = r["config"]
     lines = ["| target | N | dtype | cold lower s | cold compile s | cold total s | "
-             "cached lower s | cached compile s | cached total s | repeats | row's command |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "cached lower s | cached compile s | cached total s | repeats | "
+             "static MFLOP / MB accessed* | row's command |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for x in r["results"]:
         g = lambda k: _f(x[k]["median"], 2)  # noqa: E731
         cmd = (f"nmpc-bench compile{_device_flag(r)} --N {x['N']} --dtype {x['dtype']} "
@@ -104,8 +105,16 @@ def _compile(r: dict) -> list[str]:
             f"| {x['target']} | {x['N']} | {x['dtype']} | {g('cold_lower_s')} | "
             f"{g('cold_compile_s')} | {g('cold_lower_plus_compile_s')} | {g('cached_lower_s')} | "
             f"{g('cached_compile_s')} | {g('cached_lower_plus_compile_s')} | "
-            f"{x['cold_lower_s']['n']} | `{cmd}` |")
+            f"{x['cold_lower_s']['n']} | {_cost(x.get('cost_analysis'))} | `{cmd}` |")
+    lines += ["", "\\* XLA's static cost analysis of the compiled program; it counts a loop body "
+              "once whatever its trip count, so only `prepare` (no loops) is a total."]
     return lines
+
+
+def _cost(cost: dict | None) -> str:
+    if not cost or "flops" not in cost:
+        return "–"
+    return f"{cost['flops'] / 1e6:.2f} / {cost.get('bytes accessed', float('nan')) / 1e6:.1f}"
 
 
 def _peers(r: dict) -> list[str]:
