@@ -87,6 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("report", help="markdown tables from result JSON files")
     p.add_argument("files", type=Path, nargs="+")
+    p.add_argument("--compare", action="store_true",
+                   help="repeat runs of the same benchmark side by side")
 
     p = sub.add_parser("compile-worker", help=argparse.SUPPRESS)
     p.add_argument("--device", choices=sorted(_PLATFORMS), default=None)
@@ -126,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "report":
         from benchmarks import report
 
-        print(report.markdown([json.loads(f.read_text()) for f in args.files]))
+        print(report.markdown([json.loads(f.read_text()) for f in args.files], args.compare))
         return 0
     _configure_jax(args.device)
     solver = _solver_config(args)

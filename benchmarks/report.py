@@ -152,7 +152,44 @@ def _peers(r: dict) -> list[str]:
 _TABLES = {"latency": _latency, "throughput": _throughput, "compile": _compile, "peers": _peers}
 
 
-def markdown(reports: list[dict]) -> str:
+def spread(reports: list[dict]) -> list[str]:
+    """Repeat runs side by side: RTI-step and SQP medians per row (latency), ratios (peers)."""
+    lines = []
+    lat = [r for r in reports if r["benchmark"] == "latency"]
+    if len(lat) > 1:
+        lines += ["| N | dtype | " + " | ".join(
+                      f"run {i + 1}: RTI step / SQP µs" for i in range(len(lat))) + " |",
+                  "|---|---|" + "---|" * len(lat)]
+        keys = [(x["N"], x["dtype"]) for x in lat[0]["results"]]
+        for key in keys:
+            cells = []
+            for r in lat:
+                x = next((y for y in r["results"] if (y["N"], y["dtype"]) == key), None)
+                cells.append("–" if x is None else
+                             f"{_f(x['rti_step_us']['median'])} / "
+                             f"{_f(x.get('sqp_us', {}).get('median'))}")
+            lines.append(f"| {key[0]} | {key[1]} | " + " | ".join(cells) + " |")
+        lines.append("")
+    peers = [r for r in reports if r["benchmark"] == "peers"]
+    if len(peers) > 1:
+        names = list(peers[0]["results"][0]["ratios"])
+        lines += ["| ratio | " + " | ".join(f"run {i + 1}" for i in range(len(peers))) + " |",
+                  "|---|" + "---|" * len(peers)]
+        for name in names:
+            lines.append(f"| {name} | " + " | ".join(
+                f"{r['results'][0]['ratios'].get(name, float('nan')):.2f}" for r in peers) + " |")
+        lines.append("")
+    for r in lat + peers:
+        m = r["machine"]
+        lines.append(f"- run of {m['date']} (`{r['benchmark']}`, commit "
+                     f"{(m['git']['commit'] or '?')[:8]}): 1-min load {m['load_average'][0]:.2f}"
+                     f" at the start, {m['load_average_end'][0]:.2f} at the end")
+    return lines
+
+
+def markdown(reports: list[dict], compare: bool = False) -> str:
+    if compare:
+        return "\n".join(spread(reports))
     out = []
     for r in reports:
         out.append(f"### {r['benchmark']}: `{' '.join(r['command'])}`")
