@@ -15,13 +15,14 @@ finite iterate.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nmpc_jax.precision import full_precision
+from nmpc_jax.qp.ipm import IPMOptions, effective_tolerance, max_step_to_boundary
 from nmpc_jax.types import Array, SolverStats, Status
 
 _RUNNING = -1
@@ -53,36 +54,9 @@ class DenseQPSolution(NamedTuple):
     stats: SolverStats
 
 
-@dataclasses.dataclass(frozen=True)
-class DenseIPMOptions:
-    """Static options (hashable).
-
-    max_iterations:          iteration cap (MAX_ITERATIONS status when reached).
-    tolerance:               relative tolerance on the primal, dual and complementarity
-                             residuals; None picks 1e-10 for float64 and 1e-5 for float32.
-    fraction_to_boundary:    tau of the step rule s + alpha ds >= (1 - tau) s.
-    infeasibility_threshold: multipliers or slacks beyond this times the problem scale are
-                             taken as a certificate of infeasibility.
-    """
-
-    max_iterations: int = 30
-    tolerance: float | None = None
-    fraction_to_boundary: float = 0.995
-    infeasibility_threshold: float = 1e10
-
-    def __post_init__(self):
-        if self.max_iterations < 1:
-            raise ValueError(f"max_iterations must be >= 1, got {self.max_iterations}.")
-        if self.tolerance is not None and not self.tolerance > 0:
-            raise ValueError(f"tolerance must be positive, got {self.tolerance}.")
-        if not 0.0 < self.fraction_to_boundary < 1.0:
-            raise ValueError("fraction_to_boundary must lie in (0, 1).")
-
-
-def _max_step(v: Array, dv: Array) -> Array:
-    """Largest alpha in (0, 1] with v + alpha dv >= 0 (v > 0)."""
-    ratio = jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
-    return jnp.minimum(1.0, jnp.min(ratio))
+# The dense solver takes the OCP solver's options (``warm_start_floor`` and ``unroll`` do not
+# apply: it always starts cold and has no scan).
+DenseIPMOptions = IPMOptions
 
 
 def _validate(qp: DenseQP) -> None:
@@ -99,6 +73,7 @@ def _validate(qp: DenseQP) -> None:
         raise ValueError(f"h must have shape ({gm_shape[0]},), got {hv_shape}.")
 
 
+@full_precision
 def solve_dense_qp(qp: DenseQP, options: DenseIPMOptions = DenseIPMOptions()) -> DenseQPSolution:
     """Solve the dense QP by Mehrotra's predictor-corrector interior-point method.
 
@@ -107,9 +82,7 @@ def solve_dense_qp(qp: DenseQP, options: DenseIPMOptions = DenseIPMOptions()) ->
     _validate(qp)
     dtype = qp.g.dtype
     n_con = qp.h.shape[0]
-    tol = options.tolerance if options.tolerance is not None else (
-        1e-10 if jnp.finfo(dtype).bits == 64 else 1e-5
-    )
+    tol = effective_tolerance(options.tolerance, dtype)
     tau = options.fraction_to_boundary
     one = jnp.ones((), dtype)
     primal_scale = jnp.maximum(one, jnp.max(jnp.abs(qp.h)))
@@ -158,14 +131,18 @@ def solve_dense_qp(qp: DenseQP, options: DenseIPMOptions = DenseIPMOptions()) ->
 
         zero = jnp.zeros_like(s)
         _, ds_aff, dlam_aff = direction(chol, x, lam, s, r_dual, r_prim, zero)
-        alpha_aff = jnp.minimum(_max_step(s, ds_aff), _max_step(lam, dlam_aff))
+        alpha_aff = jnp.minimum(
+            max_step_to_boundary(s, ds_aff), max_step_to_boundary(lam, dlam_aff)
+        )
         mu_aff = jnp.sum((s + alpha_aff * ds_aff) * (lam + alpha_aff * dlam_aff)) / n_con
         sigma = jnp.clip((mu_aff / jnp.maximum(mu, jnp.finfo(dtype).tiny)) ** 3, 0.0, 1.0)
         # Centring floor at a tenth of the tolerance (as in qp.ipm): pushing mu to round-off
         # only worsens the conditioning of the Newton matrix.
         target = jnp.maximum(sigma * mu, 0.1 * tol * mu_scale) - ds_aff * dlam_aff
         dx, ds, dlam = direction(chol, x, lam, s, r_dual, r_prim, target)
-        alpha = jnp.minimum(1.0, tau * jnp.minimum(_max_step(s, ds), _max_step(lam, dlam)))
+        alpha = jnp.minimum(
+            1.0, tau * jnp.minimum(max_step_to_boundary(s, ds), max_step_to_boundary(lam, dlam))
+        )
         x_new, lam_new, s_new = x + alpha * dx, lam + alpha * dlam, s + alpha * ds
 
         chol_ok = jnp.all(jnp.isfinite(chol))

@@ -151,7 +151,7 @@ def _measure(qp: OCPQP, st: _Stacked, it: QPIterate, unroll: int):
     return it._replace(pi=pi), _Measure(r_dyn, r_c, grad, grad_n), jnp.max(jnp.abs(stat_u))
 
 
-def _max_step(v: Array, dv: Array) -> Array:
+def max_step_to_boundary(v: Array, dv: Array) -> Array:
     """Largest alpha in (0, 1] with v + alpha dv >= 0 (v > 0)."""
     if v.size == 0:
         return jnp.ones((), v.dtype)
@@ -278,7 +278,7 @@ def solve_qp(
             h_tilde, step_gradient(it, res, zero), qp.Q[-1], res.grad_n, st.M, res.r_dyn, unroll
         )
         _, _, ds_aff, dlam_aff = direction(factor, it, res, zero, vec)
-        alpha_aff = jnp.minimum(_max_step(it.s, ds_aff), _max_step(it.lam, dlam_aff))
+        alpha_aff = jnp.minimum(max_step_to_boundary(it.s, ds_aff), max_step_to_boundary(it.lam, dlam_aff))
         mu_aff = jnp.sum((it.s + alpha_aff * ds_aff) * (it.lam + alpha_aff * dlam_aff)) / max(
             nc_total, 1
         )
@@ -291,7 +291,7 @@ def solve_qp(
         mu_target = jnp.maximum(sigma * mu, 0.1 * tol * mu_scale)
         target = mu_target - ds_aff * dlam_aff
         dx, du, ds, dlam = direction(factor, it, res, target)
-        alpha = jnp.minimum(1.0, tau * jnp.minimum(_max_step(it.s, ds), _max_step(it.lam, dlam)))
+        alpha = jnp.minimum(1.0, tau * jnp.minimum(max_step_to_boundary(it.s, ds), max_step_to_boundary(it.lam, dlam)))
 
         new = QPIterate(
             x=it.x + alpha * dx,
