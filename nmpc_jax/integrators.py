@@ -78,8 +78,9 @@ def _implicit_midpoint_jvp(g, newton_iterations, primals, tangents):
     g_mid, g_lin = jax.linearize(lambda m, u_, a_: g(m, u_, *a_), mid, u, args)
     zero_u = jax.tree.map(jnp.zeros_like, u)
     zero_args = jax.tree.map(jnp.zeros_like, args)
-    g_x = jax.vmap(lambda e: g_lin(e, zero_u, zero_args), out_axes=1)(jnp.eye(x.shape[0], dtype=x.dtype))
-    f_z = jnp.eye(x.shape[0], dtype=x.dtype) - 0.5 * dt * g_x
+    eye = jnp.eye(x.shape[0], dtype=x.dtype)
+    g_x = jax.vmap(lambda e: g_lin(e, zero_u, zero_args), out_axes=1)(eye)
+    f_z = eye - 0.5 * dt * g_x
     d_residual = -dx - dt * g_lin(0.5 * dx, du, dargs) - ddt * g_mid
     return z, -jnp.linalg.solve(f_z, d_residual)
 

@@ -162,7 +162,8 @@ def stage_residual_weights(weights: Weights, stage: StageData) -> Array:
     """Weights (48,) matching ``stage_residual``; delta_i gates the mobility of leg i (2c)."""
     leg_gate = jnp.repeat(stage.contact_flags, 3)
     return jnp.concatenate(
-        [weights.state, weights.force, weights.mobility * leg_gate, weights.rho * weights.robustness]
+        [weights.state, weights.force, weights.mobility * leg_gate,
+         weights.rho * weights.robustness]
     )
 
 

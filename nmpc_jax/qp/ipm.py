@@ -278,7 +278,9 @@ def solve_qp(
             h_tilde, step_gradient(it, res, zero), qp.Q[-1], res.grad_n, st.M, res.r_dyn, unroll
         )
         _, _, ds_aff, dlam_aff = direction(factor, it, res, zero, vec)
-        alpha_aff = jnp.minimum(max_step_to_boundary(it.s, ds_aff), max_step_to_boundary(it.lam, dlam_aff))
+        alpha_aff = jnp.minimum(
+            max_step_to_boundary(it.s, ds_aff), max_step_to_boundary(it.lam, dlam_aff)
+        )
         mu_aff = jnp.sum((it.s + alpha_aff * ds_aff) * (it.lam + alpha_aff * dlam_aff)) / max(
             nc_total, 1
         )
@@ -291,7 +293,10 @@ def solve_qp(
         mu_target = jnp.maximum(sigma * mu, 0.1 * tol * mu_scale)
         target = mu_target - ds_aff * dlam_aff
         dx, du, ds, dlam = direction(factor, it, res, target)
-        alpha = jnp.minimum(1.0, tau * jnp.minimum(max_step_to_boundary(it.s, ds), max_step_to_boundary(it.lam, dlam)))
+        alpha = jnp.minimum(
+            1.0,
+            tau * jnp.minimum(max_step_to_boundary(it.s, ds), max_step_to_boundary(it.lam, dlam)),
+        )
 
         new = QPIterate(
             x=it.x + alpha * dx,

@@ -15,9 +15,9 @@ and minimising over u gives the feedback u = K x + k with [K k] = -Z_uu^{-1} [Z_
 
 The forward pass is u_k = K_k x_k + k_k, x_{k+1} = M_k (x_k, u_k) + b_k.
 
-The matrix part (P, L^{-1} with Z_uu = L L^T, K) depends only on H and M: ``factorize`` computes it once (and the
-first vector pass in the same sweep), ``solve_vector`` reuses it for further right-hand sides (the
-IPM's corrector) with matrix-vector products only.  Stacking [A B] and [Z_ux z_u] keeps the number
+The matrix part (P, L^{-1} with Z_uu = L L^T, K) depends only on H and M: ``factorize`` computes it
+once (and the first vector pass in the same sweep), ``solve_vector`` reuses it for further
+right-hand sides (the IPM's corrector) with matrix-vector products only.  Stacking [A B] and [Z_ux z_u] keeps the number
 of operations per stage small, which is what a sequential scan on a CPU pays for.
 """
 
