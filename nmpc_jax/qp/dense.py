@@ -22,7 +22,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from nmpc_jax.precision import full_precision
-from nmpc_jax.qp.ipm import IPMOptions, effective_tolerance, max_step_to_boundary
+from nmpc_jax.qp.ipm import (
+    IPMOptions,
+    effective_tolerance,
+    failure_status,
+    max_step_to_boundary,
+    next_status,
+)
 from nmpc_jax.types import Array, SolverStats, Status
 
 _RUNNING = -1
@@ -152,28 +158,14 @@ def solve_dense_qp(qp: DenseQP, options: DenseIPMOptions = DenseIPMOptions()) ->
         diverged = (jnp.max(lam_new) > options.infeasibility_threshold * dual_scale) | (
             jnp.max(s_new) > options.infeasibility_threshold * primal_scale
         )
-        fail = jnp.where(
-            ~chol_ok,
-            jnp.int32(Status.NOT_POSITIVE_DEFINITE),
-            jnp.where(~new_ok, jnp.int32(Status.NONFINITE),
-                      jnp.where(diverged, jnp.int32(Status.INFEASIBLE), jnp.int32(_RUNNING))),
-        )
+        fail = failure_status(chol_ok, new_ok, diverged)
         keep = fail != _RUNNING
         x_next = jnp.where(keep, x, x_new)
         lam_next = jnp.where(keep, lam, lam_new)
         s_next = jnp.where(keep, s, s_new)
         _, _, new_stats = measure(x_next, lam_next, s_next)
         k_next = k + 1
-        status_next = jnp.where(
-            keep,
-            fail,
-            jnp.where(
-                converged(new_stats),
-                jnp.int32(Status.SUCCESS),
-                jnp.where(k_next >= options.max_iterations, jnp.int32(Status.MAX_ITERATIONS),
-                          jnp.int32(_RUNNING)),
-            ),
-        )
+        status_next = next_status(fail, converged(new_stats), k_next, options.max_iterations)
         return x_next, lam_next, s_next, k_next, status_next, new_stats._replace(iterations=k_next)
 
     x0 = jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(H), True), -g)

@@ -169,6 +169,30 @@ def _scales(qp: OCPQP):
     return primal, dual
 
 
+def failure_status(factorization_ok: Array, iterate_ok: Array, diverged: Array) -> Array:
+    """The failure an iteration ends in (the iterate is then kept), or RUNNING (int32)."""
+    return jnp.where(
+        ~factorization_ok,
+        jnp.int32(Status.NOT_POSITIVE_DEFINITE),
+        jnp.where(~iterate_ok, jnp.int32(Status.NONFINITE),
+                  jnp.where(diverged, jnp.int32(Status.INFEASIBLE), jnp.int32(_RUNNING))),
+    )
+
+
+def next_status(failure: Array, converged: Array, iterations: Array, max_iterations: int) -> Array:
+    """Status after an iteration: its failure, else SUCCESS, MAX_ITERATIONS or RUNNING."""
+    return jnp.where(
+        failure != _RUNNING,
+        failure,
+        jnp.where(
+            converged,
+            jnp.int32(Status.SUCCESS),
+            jnp.where(iterations >= max_iterations, jnp.int32(Status.MAX_ITERATIONS),
+                      jnp.int32(_RUNNING)),
+        ),
+    )
+
+
 def _all_finite(tree) -> Array:
     leaves = jax.tree.leaves(tree)
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in leaves]))
@@ -312,26 +336,12 @@ def solve_qp(
             diverged = (jnp.max(new.lam) > options.infeasibility_threshold * dual_scale) | (
                 jnp.max(new.s) > options.infeasibility_threshold * primal_scale
             )
-        fail = jnp.where(
-            ~factor_ok,
-            jnp.int32(Status.NOT_POSITIVE_DEFINITE),
-            jnp.where(~new_ok, jnp.int32(Status.NONFINITE),
-                      jnp.where(diverged, jnp.int32(Status.INFEASIBLE), jnp.int32(_RUNNING))),
-        )
+        fail = failure_status(factor_ok, new_ok, diverged)
         keep_old = fail != _RUNNING
         it_next = jax.tree.map(lambda a, b: jnp.where(keep_old, a, b), it, new)
         it_next, res_next, new_stats = measure(it_next)
         k_next = k + 1
-        status_next = jnp.where(
-            keep_old,
-            fail,
-            jnp.where(
-                converged(new_stats),
-                jnp.int32(Status.SUCCESS),
-                jnp.where(k_next >= options.max_iterations, jnp.int32(Status.MAX_ITERATIONS),
-                          jnp.int32(_RUNNING)),
-            ),
-        )
+        status_next = next_status(fail, converged(new_stats), k_next, options.max_iterations)
         return it_next, k_next, status_next, new_stats._replace(iterations=k_next), res_next
 
     init, res0, stats0 = measure(init)
