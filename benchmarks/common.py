@@ -349,3 +349,14 @@ def _fmt(c) -> str:
             return f"{c:.2f}"
         return f"{c:.1e}"
     return str(c)
+
+
+def report(benchmark: str, config, options, results: list, **extra_config) -> dict:
+    """The JSON envelope every subcommand writes: its name, its configuration (with the scenario
+    and the solver options) and its result rows."""
+    return {
+        "benchmark": benchmark,
+        "config": {**dataclasses.asdict(config), "scenario": SCENARIO,
+                   "options": ipm_options_dict(options), **extra_config},
+        "results": results,
+    }

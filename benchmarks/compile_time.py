@@ -156,12 +156,7 @@ def run(config: CompileConfig, progress: bool = True, device: str | None = None)
                 row[f"{name}_{key}"] = common.summarize([r[key] for r in runs])
         results.append(row)
     bar.close()
-    return {
-        "benchmark": "compile",
-        "config": {**dataclasses.asdict(config), "scenario": common.SCENARIO,
-                   "options": common.ipm_options_dict(config.solver.options())},
-        "results": results,
-    }
+    return common.report("compile", config, config.solver.options(), results)
 
 
 def print_report(report: dict) -> None:

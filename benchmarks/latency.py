@@ -67,12 +67,7 @@ def run_one(N: int, dtype: str, config: LatencyConfig, progress: bool = True) ->
 def run(config: LatencyConfig, progress: bool = True) -> dict:
     results = [run_one(N, dtype, config, progress)
                for dtype in config.dtypes for N in config.horizons]
-    return {
-        "benchmark": "latency",
-        "config": {**dataclasses.asdict(config), "scenario": common.SCENARIO,
-                   "options": common.ipm_options_dict(config.solver.options())},
-        "results": results,
-    }
+    return common.report("latency", config, config.solver.options(), results)
 
 
 def print_report(report: dict) -> None:

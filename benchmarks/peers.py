@@ -136,16 +136,14 @@ def run(config: PeersConfig, progress: bool = True) -> dict:
            "hpipm_prepare_s", "hpipm_feedback_s", "hpipm_solver_s", "hpipm_iterations"]
     if ipopt is not None:
         raw += ["ipopt_s", "ipopt_iterations"]
-    return {
-        "benchmark": "peers",
-        "config": {**dataclasses.asdict(config), "scenario": common.SCENARIO,
-                   "options": common.ipm_options_dict(options), "dtype": "float64"},
-        "results": [{"N": config.N, "ticks": len(records), "solvers": solvers,
-                     "agreement": agreement, "ratios": ratios,
-                     "host_copy_us": us("host_copy_s"),
-                     "load_1min": common.summarize(col("load_1min")),
-                     "per_tick": {key: col(key) for key in raw}}],
-    }
+    return common.report(
+        "peers", config, options,
+        [{"N": config.N, "ticks": len(records), "solvers": solvers, "agreement": agreement,
+          "ratios": ratios, "host_copy_us": us("host_copy_s"),
+          "load_1min": common.summarize(col("load_1min")),
+          "per_tick": {key: col(key) for key in raw}}],
+        dtype="float64",
+    )
 
 
 def print_report(report: dict) -> None:

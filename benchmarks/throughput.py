@@ -149,12 +149,8 @@ def run_dtype(dtype: str, config: ThroughputConfig, progress: bool = True) -> di
 
 
 def run(config: ThroughputConfig, progress: bool = True) -> dict:
-    return {
-        "benchmark": "throughput",
-        "config": {**dataclasses.asdict(config), "scenario": common.SCENARIO,
-                   "options": common.ipm_options_dict(config.solver.options())},
-        "results": [run_dtype(dtype, config, progress) for dtype in config.dtypes],
-    }
+    return common.report("throughput", config, config.solver.options(),
+                         [run_dtype(dtype, config, progress) for dtype in config.dtypes])
 
 
 def print_report(report: dict) -> None:
