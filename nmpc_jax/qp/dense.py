@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nmpc_jax.precision import full_precision
+from nmpc_jax.qp import implicit
 from nmpc_jax.qp.ipm import (
     IPMOptions,
     effective_tolerance,
@@ -84,8 +85,15 @@ def solve_dense_qp(qp: DenseQP, options: DenseIPMOptions = DenseIPMOptions()) ->
     """Solve the dense QP by Mehrotra's predictor-corrector interior-point method.
 
     Starts from the unconstrained minimiser x = -H^-1 g with s = max(G x + h, 1), lambda = 1.
+    Differentiable in forward and reverse mode with respect to H, g, G, h by the
+    implicit-function theorem at the returned point (``qp.implicit``; the iterations are not
+    differentiated).
     """
     _validate(qp)
+    return _solve_dense_implicit(qp, options)
+
+
+def _solve_dense(qp: DenseQP, options: DenseIPMOptions) -> DenseQPSolution:
     dtype = qp.g.dtype
     n_con = qp.h.shape[0]
     tol = effective_tolerance(options.tolerance, dtype)
@@ -184,6 +192,9 @@ def solve_dense_qp(qp: DenseQP, options: DenseIPMOptions = DenseIPMOptions()) ->
         (x0, lam0, s0, jnp.zeros((), jnp.int32), status0, stats0),
     )
     return DenseQPSolution(x=x, lam=lam, s=s, status=status, stats=stats)
+
+
+_solve_dense_implicit = implicit.implicit_dense_solver(_solve_dense)
 
 
 __all__ = ["DenseIPMOptions", "DenseQP", "DenseQPSolution", "solve_dense_qp"]

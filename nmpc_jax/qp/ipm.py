@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from nmpc_jax.precision import full_precision
-from nmpc_jax.qp import riccati
+from nmpc_jax.qp import implicit, riccati
 from nmpc_jax.qp.types import OCPQP, QPIterate, QPSolution
 from nmpc_jax.types import Array, SolverStats, Status
 
@@ -220,16 +220,8 @@ def initial_iterate(qp: OCPQP, warm_start: QPIterate | None, floor: float) -> QP
     return QPIterate(x=x, u=warm_start.u, pi=warm_start.pi, lam=lam, s=s)
 
 
-@full_precision
-def solve_qp(
-    qp: OCPQP, warm_start: QPIterate | None = None, options: IPMOptions = IPMOptions()
-) -> QPSolution:
-    """Solve the OCP QP (20) by Mehrotra's predictor-corrector interior-point method.
-
-    Pure and vmappable; nothing raises inside: the outcome is ``QPSolution.status`` (a
-    ``Status``) and on NONFINITE / NOT_POSITIVE_DEFINITE / INFEASIBLE the returned iterate is the
-    last finite one (the starting point at worst).
-    """
+def _solve_qp(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) -> QPSolution:
+    """The IPM iterations of ``solve_qp`` (differentiated implicitly there, never unrolled)."""
     _validate_qp(qp, warm_start)
     dtype = qp.q.dtype
     tol = effective_tolerance(options.tolerance, dtype)
@@ -356,6 +348,26 @@ def solve_qp(
         (init, jnp.zeros((), jnp.int32), status0, stats0, res0),
     )
     return QPSolution(iterate=it, status=status, stats=stats)
+
+
+_solve_qp_implicit = implicit.implicit_ocp_solver(_solve_qp)
+
+
+@full_precision
+def solve_qp(
+    qp: OCPQP, warm_start: QPIterate | None = None, options: IPMOptions = IPMOptions()
+) -> QPSolution:
+    """Solve the OCP QP (20) by Mehrotra's predictor-corrector interior-point method.
+
+    Pure and vmappable; nothing raises inside: the outcome is ``QPSolution.status`` (a
+    ``Status``) and on NONFINITE / NOT_POSITIVE_DEFINITE / INFEASIBLE the returned iterate is the
+    last finite one (the starting point at worst).  Differentiable in forward and reverse mode
+    with respect to every field of ``qp`` by the implicit-function theorem at the returned point
+    (``qp.implicit``: one Riccati solve per tangent / cotangent, the iterations are not
+    differentiated); the warm start has zero derivative.
+    """
+    _validate_qp(qp, warm_start)
+    return _solve_qp_implicit(qp, warm_start, options)
 
 
 def _validate_qp(qp: OCPQP, warm_start: QPIterate | None) -> None:
