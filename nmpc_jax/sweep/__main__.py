@@ -1,0 +1,3 @@
+from nmpc_jax.sweep.cli import main
+
+main()

@@ -1,0 +1,61 @@
+"""The sweep's batch axis sharded over 4 virtual CPU devices gives the rows of the single-device
+run (issue 7, scaling out).
+
+XLA_FLAGS must be set before jax is imported, so the sharded run is a subprocess
+(``python -m nmpc_jax.sweep`` with --xla_force_host_platform_device_count=4); it is started
+first and compiles while this process runs the same chunk on its one device.
+"""
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from nmpc_jax.sweep import config as config_lib
+from nmpc_jax.sweep import runner
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+PUSH_64 = ROOT / "configs" / "push_64.toml"
+DEVICES = 4
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("sharding")
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={DEVICES}",
+               JAX_PLATFORMS="cpu", OPENBLAS_NUM_THREADS="1")
+    sharded = subprocess.Popen(
+        [sys.executable, "-m", "nmpc_jax.sweep", str(PUSH_64), "--out", str(base / "sharded"),
+         "--max-chunks", "1", "--no-progress"],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    cfg = config_lib.load(PUSH_64)
+    assert len(jax.local_devices()) == 1
+    single = runner.run_sweep(cfg, base / "single", max_chunks=1, progress=False)
+    out, err = sharded.communicate(timeout=900)
+    assert sharded.returncode == 0, err[-3000:]
+    return cfg, base, single, out
+
+
+def test_sharded_run_used_four_devices(runs):
+    _, base, _, _ = runs
+    manifest = json.loads((base / "sharded" / "manifest.json").read_text())
+    assert len(manifest["devices"]) == DEVICES
+    assert manifest["finished"] == [0]
+
+
+def test_sharded_rows_equal_single_device_rows(runs):
+    cfg, base, _, _ = runs
+    one = runner.read_rows(base / "single")
+    four = runner.read_rows(base / "sharded")
+    assert list(one) == list(four)
+    assert len(one["trial"]) == cfg.chunk_size
+    for k in one:
+        if one[k].dtype == object:
+            np.testing.assert_array_equal(one[k], four[k], err_msg=k)
+        else:
+            np.testing.assert_allclose(four[k], one[k], rtol=1e-9, atol=1e-12, err_msg=k)
