@@ -104,3 +104,26 @@ def test_boxes_scene_builder():
     assert box >= 0 and m.geom_conaffinity[box] == 1 and m.geom_contype[box] == 0
     with pytest.raises(ValueError):
         model.add_boxes(spec, [[1.0, 0.0]], [[0.6, 0.4]])
+
+
+def test_robot_module_equals_mujoco_srbd(mj_model):
+    # robot.py parses the MJCF with the stdlib; model.srbd_parameters asks MuJoCo: one source
+    # (the XML), two independent computations.
+    params = model.srbd_parameters(mj_model)
+    r = robot.hyq_params()
+    np.testing.assert_allclose(r.mass, params.robot.mass, rtol=1e-12)
+    np.testing.assert_allclose(r.inertia, params.robot.inertia, atol=1e-10)
+    np.testing.assert_allclose(r.hip_offsets, params.robot.hip_offsets, atol=1e-12)
+    np.testing.assert_allclose(robot.HYQ_COM_IN_TRUNK, params.com_in_trunk, atol=1e-12)
+    np.testing.assert_allclose(r.gravity, mj_model.opt.gravity)
+    np.testing.assert_allclose(robot.HYQ_STANDING_JOINT_ANGLES, kinematics.STANDING_JOINT_ANGLES)
+    idx = model.model_indices(mj_model)
+    joints = [int(mj_model.dof_jntid[d]) for d in idx.joint_dofs]
+    np.testing.assert_allclose(robot.HYQ_JOINT_LOWER.reshape(-1), mj_model.jnt_range[joints, 0])
+    np.testing.assert_allclose(robot.HYQ_JOINT_UPPER.reshape(-1), mj_model.jnt_range[joints, 1])
+    np.testing.assert_allclose(kinematics.JOINT_LOWER, robot.HYQ_JOINT_LOWER)
+    np.testing.assert_allclose(kinematics.JOINT_UPPER, robot.HYQ_JOINT_UPPER)
+    data = model.standing_data(mj_model)
+    np.testing.assert_allclose(robot.HYQ_STANDING_HEIGHT + robot.HYQ_FOOT_RADIUS,
+                               data.qpos[2], atol=1e-12)
+    np.testing.assert_allclose(robot.HYQ_FOOT_RADIUS, mj_model.geom_size[idx.foot_geoms[0], 0])
