@@ -1,54 +1,62 @@
 """Derivatives of QP solutions by the implicit-function theorem on the KKT conditions.
 
-The interior-point solvers return a primal-dual point w = (z, pi, lambda, s) of the OCP QP (20)
-(``qp.ipm``; z_k = (x_k, u_k)) or of a dense QP (``qp.dense``) that satisfies
+The interior-point solvers return a primal-dual point w = (z, nu, lambda, s) of the OCP QP (20)
+(``qp.ipm``; z_k = (x_k, u_k), nu = (multiplier of x_0 = x0, pi_0 .. pi_{N-1})) or of a dense QP
+(``qp.dense``) that satisfies
 
-  stationarity     H z + g + E^T pi - G^T lambda = 0          (E: x_0 = x0 and the dynamics rows
-  equalities       E z = e                                     x_{k+1} = A_k x_k + B_k u_k + b_k)
+  stationarity     H z + g + E^T nu - G^T lambda = 0     E z + e = 0:  -x_0 + x0 = 0,
+  equalities       E z + e = 0                           A_k x_k + B_k u_k + b_k - x_{k+1} = 0
   inequalities     G z + d - s = 0
   complementarity  s_i lambda_i = mu_i,   s, lambda > 0
 
 to the solver's tolerance, with mu_i the complementarity products of the returned point (at most
 the tolerance times the problem scale).  Differentiating these equations in the data theta with
-mu held fixed (the perturbed-complementarity choice) gives, with Sigma = diag(lambda / s),
+mu held fixed (the perturbed-complementarity choice) and ds = G dz + a_3 substituted gives the
+linear system K dy = -(a_1, a_2, lambda a_3) in dy = (dz, dnu, dlambda):
 
-  ds = G dz + a_3,          a_3 = dG z + dd
-  dlambda = -Sigma ds
-  (H + G^T Sigma G) dz + E^T dpi = -(a_1 + G^T Sigma a_3),   a_1 = dH z + dg + dE^T pi - dG^T lambda
-  E dz = -(dE z - de),
+  H dz + E^T dnu - G^T dlambda = -a_1,     a_1 = dH z + dg + dE^T nu - dG^T lambda
+  E dz                         = -a_2,     a_2 = dE z + de   (dx0; dA x + dB u + db)
+  Lambda G dz + S dlambda      = -Lambda a_3,   a_3 = dG z + dd,
 
-i.e. one equality-constrained LQ problem with the condensed Hessian H~ = H + G^T Sigma G of the
-IPM's own Newton steps, the linear term a_1 + G^T Sigma a_3, dynamics offsets dA x + dB u + db
-and initial state dx0: one Riccati factorisation and one vector / forward sweep
-(``riccati.factorize``, ``riccati.forward``, ``riccati.costates``), no dense KKT matrix and no
-differentiation of the IPM's iterations (dense QPs: one Cholesky of H~).
+then ds = G dz + a_3.  Eliminating dlambda = -Sigma (G dz + a_3), Sigma = diag(lambda / s),
+leaves one equality-constrained LQ problem with the condensed Hessian H~ = H + G^T Sigma G of
+the IPM's own Newton steps: one Riccati factorisation (``riccati.factorize``), and per
+right-hand side one vector and one forward sweep (``riccati.solve_vector``, ``riccati.forward``)
+that also yield dnu_k = P_k dx_k + p_k.  No dense KKT matrix is formed and the IPM's iterations
+are never differentiated (dense QPs: one Cholesky factorisation of H~).
+
+Round-off.  On active rows Sigma ~ lambda^2 / mu reaches 1e12-1e18 at float64 tolerances, and the
+condensed solve alone is then accurate only to about eps * max Sigma (5e-5 relative measured at
+tolerance 1e-12).  Each solve is therefore refined against the unreduced K, whose entries stay of
+order one (y <- y + K~^-1 (b - K y), ``refinement_steps`` = 4 extra sweeps with the same
+factorisation): relative errors 5e-5, 2e-5, 2e-9, 1e-10 after 0, 1, 3, 4 steps on a test QP
+with Sigma up to 4e18, i.e. the finite-difference noise floor.
 
 Why mu fixed and not the active-set limit.  As mu -> 0 with strict complementarity, Sigma_i -> inf
 on active rows (ds_i -> 0: the row stays active) and -> 0 on inactive ones (dlambda_i -> 0), so
-this is the active-set derivative up to O(mu / lambda_i^2) on active and O(mu / s_i^2) on inactive
-rows (relative 1e-10 or less at the float64 tolerances).  Unlike the active-set derivative it
-needs no threshold that decides which rows are active (a discontinuous choice under noise), it
-is the exact derivative of the smooth map the solver evaluates (an RTI at tolerance 1e-6 has mu
-of 1e-7 times the problem scale, not 0), it is defined at weakly active rows (s_i and lambda_i
-both ~ sqrt(mu): Sigma_i of order one, a derivative between the two one-sided ones, where the
-active-set derivative does not exist), and it reuses the IPM's condensed LQ structure, where
-imposing active rows as equalities would need an LQ solver with stage-wise equality constraints.
+this is the active-set derivative up to O(s_i / lambda_i) = O(mu / lambda_i^2) on active and
+O(lambda_i / s_i) on inactive rows.  Unlike the active-set derivative it needs no threshold that
+decides which rows are active (a discontinuous choice under noise), it is the derivative of the
+smooth map the solver evaluates (an RTI at tolerance 1e-6 has mu of 1e-7 times the problem
+scale, not 0), it exists at weakly active rows (s_i, lambda_i both ~ sqrt(mu): Sigma_i of order
+one; for a single such row the derivative is a convex combination of the two one-sided ones),
+and it reuses the IPM's condensed LQ structure, where imposing active rows as equalities would
+need an LQ solver with stage-wise equality constraints.
 
-The tangent map above is linear in d theta, so JAX transposes it for reverse mode: the adjoint is
-the same LQ problem (H~ is symmetric) with right-hand side from the output cotangents,
-  (H~ zeta + E^T nu) = z_bar - G^T (Sigma lambda_bar - s_bar),  E zeta = pi_bar,
-one more Riccati solve per backward pass; the wrapped solvers are therefore differentiable in
-forward (``jax.jvp`` / ``jax.jacfwd``) and reverse mode (``jax.grad`` / ``jax.vjp``).  The warm
-start gets a zero derivative (the solution does not depend on it), status and iteration counts are
-integers (float0 tangents) and the residual statistics get zero tangents.  A failed solve
-(NONFINITE, NOT_POSITIVE_DEFINITE, INFEASIBLE) has no KKT point: its tangents are zero (the
-callers then keep their fallback), and no NaN enters either mode.  MAX_ITERATIONS gives the
+Both modes.  The wrapped solvers are ``jax.custom_jvp`` functions whose tangent is the linear
+solve above, written as ``jax.lax.custom_linear_solve`` with an explicit transpose solve: reverse
+mode (``jax.grad`` / ``jax.vjp``) solves the adjoint system K^T zeta = (z_bar, nu_bar,
+lambda_bar) with the same condensed factorisation,
+
+  H~ zeta_z + E^T zeta_nu = z_bar - G^T Sigma lambda_bar,   E zeta_z = nu_bar,
+  zeta_comp = (lambda_bar + G zeta_z) / s,
+
+and forward mode (``jax.jvp`` / ``jax.jacfwd``, e.g. through MJX's while loops) solves K.  The
+warm start gets a zero derivative (the solution does not depend on it), status and iteration
+counts are integers (float0 tangents), the residual statistics get zero tangents.  A failed solve
+(NONFINITE, NOT_POSITIVE_DEFINITE, INFEASIBLE) has no KKT point: its tangents and cotangents are
+zero (the callers keep their fallback) and no NaN enters either mode.  MAX_ITERATIONS gives the
 derivative of the KKT system at the returned, not fully converged, point.
-
-Accuracy (float64, tests/test_implicit.py): x, u and pi tangents agree with central finite
-differences and with the dense active-set KKT derivative to 1e-8 or better; lambda tangents of
-active rows are products Sigma (G dz + a_3) of a large Sigma and a cancelled difference, good to
-about eps * Sigma * |G dz| (1e-6 relative at tolerance 1e-12).
 """
 
 from __future__ import annotations
@@ -137,13 +145,25 @@ def _condensed_solver(p: _KKTPoint, unroll: int):
     return solve, sigma
 
 
-def _refined(approx, operator, b, steps: int):
-    """Iterative refinement: y <- y + approx(b - operator(y)), ``steps`` times."""
-    y = approx(b)
-    for _ in range(steps):
-        r = jax.tree.map(jnp.subtract, b, operator(y))
-        y = jax.tree.map(jnp.add, y, approx(r))
-    return y
+def _refined_solve(matvec, rhs, approx, approx_transpose, steps: int):
+    """y = K^-1 rhs for the linear map ``matvec`` = K, as a ``custom_linear_solve`` whose
+    transpose (reverse mode) solves K^T by ``approx_transpose``.  ``approx`` / ``approx_transpose``
+    are the condensed solves; each is refined ``steps`` times against the unreduced K (K^T),
+    y <- y + approx(b - K y): the solves are called, never differentiated, so the loop is a
+    ``fori_loop`` traced once."""
+
+    def refined(approx_fn):
+        def solve(operator, b):
+            def step(_, y):
+                r = jax.tree.map(jnp.subtract, b, operator(y))
+                return jax.tree.map(jnp.add, y, approx_fn(r))
+
+            return jax.lax.fori_loop(0, steps, step, approx_fn(b))
+
+        return solve
+
+    return jax.lax.custom_linear_solve(
+        matvec, rhs, solve=refined(approx), transpose_solve=refined(approx_transpose))
 
 
 def _kkt_solve(p: _KKTPoint, rhs, unroll: int, refinement_steps: int):
@@ -177,15 +197,12 @@ def _kkt_solve(p: _KKTPoint, rhs, unroll: int, refinement_steps: int):
         x, u, nu = solve_c(w_x - cx, w_u - cu, w_nu)
         return x, u, nu, (w_lam + g_z(x, u)) / p.s
 
-    return jax.lax.custom_linear_solve(
-        lambda y: _kkt_matvec(p, y), rhs,
-        solve=lambda mv, b: _refined(approx, mv, b, refinement_steps),
-        transpose_solve=lambda vm, b: _refined(approx_transpose, vm, b, refinement_steps),
-    )
+    return _refined_solve(lambda y: _kkt_matvec(p, y), rhs, approx, approx_transpose,
+                          refinement_steps)
 
 
 def ocp_qp_tangent(
-    qp: OCPQP, sol: QPSolution, dqp: OCPQP, unroll: int = 1, refinement_steps: int = 2
+    qp: OCPQP, sol: QPSolution, dqp: OCPQP, unroll: int = 1, refinement_steps: int = 4
 ) -> QPIterate:
     """Tangent (dx, du, dpi, dlambda, ds) of the solution ``sol`` of ``qp`` along the data tangent
     ``dqp`` (same layout as ``qp``); zero where ``sol.status`` is a failure.  Linear in ``dqp``."""
@@ -252,7 +269,7 @@ def implicit_ocp_solver(
 
 
 def dense_qp_tangent(qp, x: Array, lam: Array, s: Array, ok: Array, dqp,
-                     refinement_steps: int = 2):
+                     refinement_steps: int = 4):
     """Tangents (dx, dlambda, ds) of the solution (x, lambda, s) of the dense QP
     min 1/2 x^T H x + g^T x s.t. G x + h >= 0 (fields H, g, G, h) along ``dqp``; zero where
     ``ok`` is False.  One Cholesky factorisation of H + G^T Sigma G, refined against the
@@ -271,13 +288,18 @@ def dense_qp_tangent(qp, x: Array, lam: Array, s: Array, ok: Array, dqp,
         dx = jax.scipy.linalg.cho_solve((chol, True), r_stat + G.T @ (r_comp / s))
         return dx, (r_comp - lam * (G @ dx)) / s
 
-    def operator(y):
+    def approx_transpose(w):
+        w_x, w_lam = w
+        dx = jax.scipy.linalg.cho_solve((chol, True), w_x - G.T @ (lam / s * w_lam))
+        return dx, (w_lam + G @ dx) / s
+
+    def matvec(y):
         dx, dlam = y
         return H @ dx - G.T @ dlam, lam * (G @ dx) + s * dlam
 
     a3 = dqp.G @ x + dqp.h
     rhs = (-(dqp.H @ x + dqp.g - dqp.G.T @ lam), -lam * a3)
-    dx, dlam = _refined(approx, operator, rhs, refinement_steps)
+    dx, dlam = _refined_solve(matvec, rhs, approx, approx_transpose, refinement_steps)
     return tuple(_where(ok, a, 0.0) for a in (dx, dlam, G @ dx + a3))
 
 
