@@ -48,6 +48,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sqp-max-iterations", type=int, default=50)
     _solver_args(p)
 
+    p = sub.add_parser("floor", help="device rates, work per robot-step and the batched floor")
+    _common_args(p)
+    p.add_argument("--N", type=int, default=50)
+    p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    p.add_argument("--batch", type=int, default=16384)
+    p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("--bandwidth-mib", type=int, default=1024)
+    _solver_args(p)
+
     p = sub.add_parser("throughput", help="vmapped RTI steps over growing batches")
     _common_args(p)
     p.add_argument("--N", type=int, default=50)
@@ -157,6 +166,12 @@ def main(argv: list[str] | None = None) -> int:
             N=args.N, dtypes=tuple(args.dtype), batches=tuple(args.batch),
             warm_ticks=args.warm_ticks, min_repeats=args.min_repeats, min_time_s=args.min_time,
             max_call_s=args.max_call_seconds, solver=solver), progress)
+    elif args.command == "floor":
+        from benchmarks import floor as mod
+
+        report = mod.run(mod.FloorConfig(
+            N=args.N, dtype=args.dtype, batch=args.batch, repeats=args.repeats,
+            bandwidth_mib=args.bandwidth_mib, solver=solver), progress)
     elif args.command == "compile":
         from benchmarks import compile_time as mod
 

@@ -19,7 +19,11 @@ contact frame (f_K = K^T f):
 A swing foot's force does not enter the dynamics and its reference is zero, so its optimum is
 f = 0; the box |f_j| <= f_max keeps that optimum strictly inside a set with non-empty interior.
 Imposing the pyramid (whose apex is f = 0) or f = 0 itself would put the solution on a degenerate
-vertex / an empty interior, which stalls interior-point methods.
+vertex / an empty interior, which stalls interior-point methods.  A swing force also gets the weight
+``SWING_FORCE_WEIGHT`` (1 N^-2) beside R: its optimum stays f = 0 (and the cost there 0), but with R
+alone (~1e-3) its curvature is tiny against the box width 2 f_max, the Newton steps of these
+decoupled variables overshoot from one side of the box to the other and Mehrotra's method cycles
+(measured: 14 of 256 warm-started robots at the iteration cap, complementarity stuck near 1e3).
 """
 
 from __future__ import annotations
@@ -52,6 +56,7 @@ DEFAULT_FORCE_MIN = 0.0
 DEFAULT_FORCE_MAX = 500.0
 DEFAULT_HIP_TO_FOOT = (0.0, 0.0, -0.55)
 DEFAULT_RHO = 3e-5
+SWING_FORCE_WEIGHT = 1.0  # extra weight on swing-foot forces (module docstring)
 # Table 2 (diagonals): Q = (Q_pc, Q_v, Q_Phi, Q_omega), R, M, P per foot.
 DEFAULT_Q = (0.0, 0.0, 0.0, 100.0, 100.0, 100.0, 0.0, 0.0, 100.0, 100.0, 100.0, 1000.0)
 DEFAULT_R = (1e-3, 1e-3, 8e-4)
@@ -161,8 +166,9 @@ def stage_residual(x: Array, u: Array, model: ModelData, stage: StageData) -> Ar
 def stage_residual_weights(weights: Weights, stage: StageData) -> Array:
     """Weights (48,) matching ``stage_residual``; delta_i gates the mobility of leg i (2c)."""
     leg_gate = jnp.repeat(stage.contact_flags, 3)
+    force = weights.force + (1.0 - leg_gate) * SWING_FORCE_WEIGHT
     return jnp.concatenate(
-        [weights.state, weights.force, weights.mobility * leg_gate,
+        [weights.state, force, weights.mobility * leg_gate,
          weights.rho * weights.robustness]
     )
 

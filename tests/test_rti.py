@@ -183,3 +183,18 @@ def test_bad_state_and_horizon_raise_value_error(base):
         rti.solve_sqp(base.ocp, base.x0, base.guess, max_iterations=0)
     with pytest.raises(ValueError, match="max_iterations"):
         dataclasses.replace(OPTIONS.qp, max_iterations=0)
+
+
+def test_warm_started_qp_with_swing_feet_converges():
+    """Regression: the second tick of a perturbed trot (a warm start whose multipliers came from
+    other contact phases) made Mehrotra's method cycle on the decoupled swing-foot forces (box
+    +-f_max, curvature ~1e-3) until the iteration cap.  ``ocp.SWING_FORCE_WEIGHT`` fixes it."""
+    p = problems.flat_trot(50)
+    noise = jax.random.normal(jax.random.PRNGKey(0), (256, 12), jnp.float32)[0]
+    x0 = p.x0 + 0.01 * noise.astype(p.x0.dtype)
+    options = rti.RTIOptions()
+    state, first = _step(p.ocp, rti.init_state(p.ocp, p.x0, p.guess), x0, options)
+    _, second = _step(p.ocp, rti.shift(state), x0, options)
+    assert int(first.status) == Status.SUCCESS
+    assert int(second.status) == Status.SUCCESS
+    assert int(second.stats.iterations) <= 15

@@ -41,6 +41,8 @@ except ImportError as err:  # pragma: no cover - exercised only without casadi
         "nmpc_jax.peers needs CasADi: pip install casadi (it is part of the 'dev' extra)."
     ) from err
 
+from nmpc_jax.ocp import SWING_FORCE_WEIGHT  # a weight of the OCP's definition, like its data
+
 NX = 12
 NU = 12
 NUM_FEET = 4
@@ -211,7 +213,9 @@ def stage_residuals(x, u, t: StageTerms):
     mobility (2c) on stance feet, force robustness (2d) in the contact frames."""
     rot = rotation(x[6:9])
     r = [x - _dm(t.x_ref), u - _dm(t.u_ref)]
-    w = [_dm(t.Q), _dm(t.R)]
+    # Swing feet: R plus the swing-force weight (their optimum f = 0 is unchanged by it).
+    swing = ca.vertcat(*[(1 - _scalar(t.flags[i])) * ca.DM.ones(3, 1) for i in range(NUM_FEET)])
+    w = [_dm(t.Q), _dm(t.R) + SWING_FORCE_WEIGHT * swing]
     for i in range(NUM_FEET):
         hip_to_foot = ca.mtimes(rot.T, _dm(t.feet[i]) - x[0:3]) - _dm(t.hip_offsets[i])
         r.append(hip_to_foot - _dm(t.hf_ref[i]))

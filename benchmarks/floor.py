@@ -1,0 +1,217 @@
+"""``floor``: how fast a batched RTI step could be on this device, from its measured rates.
+
+For a batch of B robots (the ``throughput`` inputs: one warm closed-loop tick, perturbed state
+estimates) this measures, in one process:
+
+* the device's rates: memory bandwidth of a large elementwise kernel (read + write of
+  ``bandwidth_mib`` MiB) and the FLOP rate of the batched small matrix products that dominate
+  the Riccati recursion ((24 x 12) @ (12 x 24), B N of them at once);
+* the work of one robot-step: ``prepare``'s FLOPs from XLA's cost analysis of the compiled
+  program (it has no loops, so the count is complete) and its least memory traffic (the QP it
+  writes, the data it reads); one IPM iteration's FLOPs and least traffic by a hand count of the
+  sweeps ``qp.ipm`` makes (``qp_iteration_work``: XLA counts a while-loop body once whatever its
+  trip count, so its cost analysis cannot count the Riccati scans);
+* the measured times of ``jit(vmap(prepare))`` and ``jit(vmap(feedback))`` and the QP
+  iterations (batch maximum, which is what a batched while loop runs).
+
+The floor is each phase's max(FLOPs / FLOP rate, bytes / bandwidth), the QP phase times the
+measured iteration count: the time of this algorithm (same FLOPs, same iteration count) if every
+kernel ran at the device's measured rates and nothing but the sweeps' inputs and outputs went
+through memory.  XLA's own byte count of ``prepare`` (every unfused intermediate) is reported
+beside it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks import common
+from benchmarks.throughput import _batch_inputs
+from nmpc_jax import rti
+from nmpc_jax.types import NC, NU, NX, OCPData
+
+
+@dataclasses.dataclass(frozen=True)
+class FloorConfig:
+    N: int = 50
+    dtype: str = "float32"
+    batch: int = 16384
+    cost_batch: int = 64
+    repeats: int = 10
+    bandwidth_mib: int = 1024
+    warm_ticks: int = 10
+    noise: float = 1e-3
+    seed: int = 0
+    solver: common.SolverConfig = common.SolverConfig()
+
+
+def _median_time(fn, *args, repeats: int) -> float:
+    jax.block_until_ready(fn(*args))
+    return float(np.median([common.timed(fn, *args)[1] for _ in range(repeats)]))
+
+
+def measure_bandwidth(mib: int, dtype, repeats: int) -> dict:
+    """Bytes per second of y = a x + b over ``mib`` MiB (one read and one write per element)."""
+    n = mib * 2**20 // jnp.dtype(dtype).itemsize
+    x = jnp.ones((n,), dtype)
+    t = _median_time(jax.jit(lambda v: v * 1.0001 + 0.5), x, repeats=repeats)
+    return {"bytes": 2 * x.nbytes, "median_s": t, "bytes_per_s": 2 * x.nbytes / t}
+
+
+def measure_matmul_rate(count: int, dtype, repeats: int) -> dict:
+    """FLOP/s of ``count`` independent (24 x 12) @ (12 x 24) products (the size of M^T (P M))."""
+    key_a, key_b = jax.random.split(jax.random.PRNGKey(1))
+    a = jax.random.normal(key_a, (count, NX + NU, NX), dtype)
+    b = jax.random.normal(key_b, (count, NX, NX + NU), dtype)
+    fn = jax.jit(lambda p, q: jnp.einsum("kij,kjl->kil", p, q,
+                                         precision=jax.lax.Precision.HIGHEST))
+    t = _median_time(fn, a, b, repeats=repeats)
+    flops = 2.0 * count * (NX + NU) * NX * (NX + NU)
+    return {"count": count, "flops": flops, "median_s": t, "flops_per_s": flops / t}
+
+
+def _cost(compiled, robots: int) -> dict:
+    analysis = compiled.cost_analysis()
+    if isinstance(analysis, (list, tuple)):
+        analysis = analysis[0] if analysis else {}
+    analysis = analysis or {}
+    flops = analysis.get("flops")
+    nbytes = analysis.get("bytes accessed")
+    return {"flops_per_robot": None if flops is None else float(flops) / robots,
+            "bytes_per_robot": None if nbytes is None else float(nbytes) / robots}
+
+
+def qp_iteration_work(N: int, itemsize: int, nx: int = NX, nu: int = NU, nc: int = NC) -> dict:
+    """Hand count of one IPM iteration as ``qp.ipm`` computes it (leading terms; products
+    2 m n k, Cholesky and triangular inverse n^3 / 3 each).
+
+    FLOPs: the condensed Hessian H + G^T Sigma G, the factorisation (P M, M^T P M, Cholesky of
+    Z_uu, L^{-1}, Y, Y^T Y, gains), two backward vector passes, two forward passes and the
+    residuals / costates of the new iterate.  Bytes: the least traffic of those sweeps when
+    nothing stays on chip between them: H, G, M read to build and factor Z; the factor (P, L^{-1},
+    K) written once and read by the three later sweeps; M read by each of them; about twelve
+    stage vectors of the iterate and residuals read or written per sweep.
+    """
+    n = nx + nu
+    factor_flops = (2 * nc * n * n + 2 * nx * nx * n + 2 * n * nx * n + 2 * nu**3 / 3
+                    + 3 * 2 * nu * nu * (nx + 1))
+    vector_pass = 2 * nx * nx + 2 * n * nx + 2 * nu * nu * 2 + 2 * nx * nu
+    forward_pass = 2 * nu * nx + 2 * nx * n + 2 * nc * n
+    residuals = 2 * n * n + 2 * nc * n + 2 * nx * n + 2 * nx * nx
+    flops = N * (factor_flops + 2 * vector_pass + 2 * forward_pass + residuals)
+    factor_size = nx * nx + nu * nu + nu * nx
+    stage_vectors = 12 * (n + nc)
+    words = N * (n * n + nc * n + nx * n            # H, G, M for Z
+                 + factor_size * 4                  # factor written, read 3 times
+                 + nx * n * 3                       # M in the later sweeps
+                 + 5 * stage_vectors)               # iterate / residual vectors, 5 sweeps
+    return {"flops_per_robot": float(flops), "bytes_per_robot": float(words * itemsize),
+            "factorization_flops_per_robot": float(N * factor_flops)}
+
+
+def prepare_minimal_bytes(N: int, itemsize: int, nx: int = NX, nu: int = NU,
+                          nc: int = NC) -> float:
+    """Least traffic of ``prepare``: the QP it writes (Q, S, R, q, r, A, B, b, D, d) and the
+    linearisation point and stage data it reads (about 100 numbers per stage)."""
+    qp_words = nx * nx + nu * nx + nu * nu + nx + nu + nx * nx + nx * nu + nx + nc * nu + nc
+    return float(N * (qp_words + nx + nu + 100) * itemsize)
+
+
+def _floor_time(work: dict, flops_per_s: float, bytes_per_s: float) -> float | None:
+    if work["flops_per_robot"] is None or work["bytes_per_robot"] is None:
+        return None
+    return max(work["flops_per_robot"] / flops_per_s, work["bytes_per_robot"] / bytes_per_s)
+
+
+def run(config: FloorConfig, progress: bool = True) -> dict:
+    dtype = common.DTYPES[config.dtype]
+    options = config.solver.options()
+    loop = common.ClosedLoop(config.N, config.dtype, options)
+    last = {}
+    loop.run(1, warmup=config.warm_ticks, on_tick=lambda tick, record: last.update(tick=tick))
+    tick = last["tick"]
+
+    def note(msg):
+        if progress:
+            print(f"[floor] {msg}", flush=True)
+
+    note("device rates")
+    bandwidth = measure_bandwidth(config.bandwidth_mib, dtype, config.repeats)
+    matmul = measure_matmul_rate(config.batch * config.N, dtype, config.repeats)
+
+    note("work per robot-step (XLA cost analysis)")
+    ocp_c, state_c, x0_c = _batch_inputs(tick, config.cost_batch, config.noise, config.seed)
+    in_ocp = OCPData(None, None, 0)
+    prep_fn = jax.jit(jax.vmap(functools.partial(rti.prepare, options=options),
+                               in_axes=(in_ocp, 0)))
+    prep_cost = _cost(prep_fn.lower(ocp_c, state_c).compile(), config.cost_batch)
+    itemsize = jnp.dtype(dtype).itemsize
+    prep_min = {"flops_per_robot": prep_cost["flops_per_robot"],
+                "bytes_per_robot": prepare_minimal_bytes(config.N, itemsize)}
+    iteration_work = qp_iteration_work(config.N, itemsize)
+
+    note(f"measured phases at B = {config.batch}")
+    ocp_b, state_b, x0_b = _batch_inputs(tick, config.batch, config.noise, config.seed)
+    prep_b = jax.jit(jax.vmap(functools.partial(rti.prepare, options=options),
+                              in_axes=(in_ocp, 0)))
+    feed_b = jax.jit(jax.vmap(functools.partial(rti.feedback, options=options)))
+    step_b = jax.jit(jax.vmap(functools.partial(rti.rti_step, options=options),
+                              in_axes=(in_ocp, 0, 0)))
+    prepared = prep_b(ocp_b, state_b)
+    t_prep = _median_time(prep_b, ocp_b, state_b, repeats=config.repeats)
+    t_feed = _median_time(feed_b, prepared, x0_b, repeats=config.repeats)
+    t_step = _median_time(step_b, ocp_b, state_b, x0_b, repeats=config.repeats)
+    _, result = feed_b(prepared, x0_b)
+    iterations = int(np.asarray(result.stats.iterations).max())
+
+    rate_f, rate_b = matmul["flops_per_s"], bandwidth["bytes_per_s"]
+    floor_prep = _floor_time(prep_min, rate_f, rate_b)
+    floor_iter = _floor_time(iteration_work, rate_f, rate_b)
+    floor_step = None if floor_prep is None or floor_iter is None else (
+        floor_prep + iterations * floor_iter)
+    measured_per_robot = t_step / config.batch
+    result_row = {
+        "N": config.N, "dtype": config.dtype, "batch": config.batch,
+        "rates": {"bandwidth": bandwidth, "batched_matmul": matmul},
+        "work": {"prepare_xla_cost_analysis": prep_cost, "prepare_floor": prep_min,
+                 "qp_iteration_hand_count": iteration_work},
+        "measured": {
+            "prepare_s": t_prep, "feedback_s": t_feed, "rti_step_s": t_step,
+            "qp_iterations_max": iterations,
+            "qp_iterations_mean": float(np.asarray(result.stats.iterations).mean()),
+            "steps_per_s": config.batch / t_step,
+        },
+        "floor": {
+            "prepare_s_per_robot": floor_prep, "qp_iteration_s_per_robot": floor_iter,
+            "rti_step_s_per_robot": floor_step,
+            "steps_per_s": None if not floor_step else 1.0 / floor_step,
+            "measured_over_floor": None if not floor_step else measured_per_robot / floor_step,
+        },
+    }
+    return common.report("floor", config, options, [result_row])
+
+
+def print_report(report: dict) -> None:
+    for r in report["results"]:
+        rates, work, meas, floor = r["rates"], r["work"], r["measured"], r["floor"]
+        print(f"floor, N={r['N']} {r['dtype']}, B={r['batch']}")
+        print(f"  bandwidth {rates['bandwidth']['bytes_per_s'] / 1e9:.1f} GB/s; batched "
+              f"(24x12)@(12x24) {rates['batched_matmul']['flops_per_s'] / 1e9:.1f} GFLOP/s")
+        for name, w in (("prepare, XLA cost analysis", work["prepare_xla_cost_analysis"]),
+                        ("prepare, floor (XLA FLOPs, least bytes)", work["prepare_floor"]),
+                        ("one QP iteration, hand count", work["qp_iteration_hand_count"])):
+            if w["flops_per_robot"] is not None:
+                print(f"  {name}: {w['flops_per_robot'] / 1e6:.2f} MFLOP, "
+                      f"{w['bytes_per_robot'] / 1e6:.3f} MB per robot")
+        print(f"  measured: prepare {meas['prepare_s'] * 1e3:.2f} ms, feedback "
+              f"{meas['feedback_s'] * 1e3:.2f} ms ({meas['qp_iterations_max']} QP iterations), "
+              f"RTI step {meas['rti_step_s'] * 1e3:.2f} ms -> {meas['steps_per_s']:,.0f} steps/s")
+        if floor["steps_per_s"]:
+            print(f"  floor: {floor['steps_per_s']:,.0f} steps/s; measured / floor = "
+                  f"{floor['measured_over_floor']:.1f}x")
