@@ -61,6 +61,17 @@ def test_bad_sections_raise(raw, message):
         config_lib.from_dict(raw)
 
 
+def test_terrain_factors_without_trial_fields_are_skipped():
+    from nmpc_jax.sim import Trial
+
+    if "terrain_seed" in Trial._fields:
+        pytest.skip("Trial has terrain fields")
+    with pytest.warns(UserWarning, match="terrain_seed"):
+        cfg = config_lib.from_dict({"factors": {"terrain_seed": {"dist": "choice",
+                                                                 "values": [1, 2]}}})
+    assert "terrain_seed" not in cfg.factors
+
+
 def test_sampling_is_deterministic_and_per_factor():
     cfg = config_lib.load(PUSH_64)
     a = config_lib.sample(cfg)

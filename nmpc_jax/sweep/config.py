@@ -50,9 +50,10 @@ FACTORS: dict[str, tuple[str, Any]] = {
     "command_yaw_rate": ("rad/s", 0.0),
     "gait": ("crawl | trot | pace | stand", "crawl"),
 }
-# Factors that need terrain fields of ``Trial`` (skipped with a warning while it has none).
+# Terrain factors: numbers passed to the ``Trial`` field of the same name (per-trial terrain);
+# skipped with a warning while ``Trial`` has no such field.
 TERRAIN_FACTORS = ("terrain_seed", "terrain_type")
-CATEGORICAL = ("gait", "terrain_type")
+CATEGORICAL = ("gait",)
 GAITS = ("crawl", "trot", "pace", "stand")
 
 SWEEP_DEFAULTS = {"trials": 64, "seed": 0, "chunk_size": 32}
@@ -64,9 +65,10 @@ _DISTS = {"uniform": ("low", "high"), "normal": ("mean", "std"), "choice": ("val
 _OPTIONAL = {"uniform": (), "normal": ("low", "high"), "choice": ("p",), "fixed": ()}
 
 
-def terrain_supported() -> bool:
-    """Whether ``Trial`` carries per-trial terrain fields (added by the terrain issue)."""
-    return any(f.startswith("terrain") for f in Trial._fields)
+def terrain_supported(name: str) -> bool:
+    """Whether ``Trial`` has a field ``name`` (per-trial terrain, added by the terrain issue);
+    such a factor is passed to that field as a number."""
+    return name in Trial._fields
 
 
 @dataclasses.dataclass(frozen=True)
@@ -214,9 +216,9 @@ def from_dict(raw: dict, base_dir: str | pathlib.Path = ".") -> SweepConfig:
     factors = {}
     for name, spec in raw.get("factors", {}).items():
         if name in TERRAIN_FACTORS:
-            if not terrain_supported():
-                warnings.warn(f"factor {name!r} ignored: this version's Trial has no terrain "
-                              f"fields (flat ground only).", stacklevel=2)
+            if not terrain_supported(name):
+                warnings.warn(f"factor {name!r} ignored: this version's Trial has no field "
+                              f"{name!r} (flat ground only).", stacklevel=2)
                 continue
         elif name not in FACTORS:
             raise ValueError(f"unknown factor {name!r}; known: {sorted(FACTORS)}.")

@@ -48,7 +48,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from nmpc_jax.reference import gait as gait_lib
 from nmpc_jax.sim import SimConfig, Trial, default_controller, make_rollout, make_trial
 from nmpc_jax.sweep import report
-from nmpc_jax.sweep.config import CATEGORICAL, SweepConfig, config_hash, sample
+from nmpc_jax.sweep.config import CATEGORICAL, TERRAIN_FACTORS, SweepConfig, config_hash, sample
 from nmpc_jax.sweep.outcomes import OUTCOMES, Objective, trial_outcomes
 
 SCHEMA = "nmpc-sweep/1"
@@ -115,6 +115,7 @@ def make_trials(config: SweepConfig, samples: dict[str, np.ndarray], rows: np.nd
         "push_start": s["push_start"], "push_duration": s["push_duration"],
         "friction": s["friction"], "mass_scale": 1.0 + s["mass_error"].astype(float),
     }
+    values.update({k: v for k, v in s.items() if k in TERRAIN_FACTORS})
     fields = {}
     for name in Trial._fields:
         default = getattr(template, name)
@@ -347,6 +348,17 @@ def read_rows(out_dir) -> dict[str, np.ndarray]:
     return table
 
 
+def _write_parquet(path: pathlib.Path, table: dict) -> None:
+    """All rows as Parquet, where pyarrow is installed (the CSV parts stay the record)."""
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        return
+    pq.write_table(pa.table({k: (v.astype(str) if v.dtype == object else v)
+                             for k, v in table.items()}), path)
+
+
 def _bounds(spec: dict) -> tuple[float, float] | None:
     return (spec["low"], spec["high"]) if spec["dist"] == "uniform" else None
 
@@ -404,6 +416,7 @@ def summarize(out_dir, config: SweepConfig, plot: bool = True) -> dict:
         "config": config.raw,
     }
     _write_json_atomic(out / "summary.json", summary)
+    _write_parquet(out / "rows.parquet", table)
     if plot and breakdowns:
         s = summary["success"]
         report.plot_breakdowns(
