@@ -1,6 +1,8 @@
-"""``nmpc-sweep CONFIG.toml --out DIR``: run (or resume) a Monte-Carlo sweep of the MJX closed
-loop; writes rows.csv, manifest.json, summary.json and breakdown.png to DIR (see
-``nmpc_jax.sweep.runner``).  Flags override the config's [sweep] / [sim] entries.
+"""nmpc-sweep: run (or resume) a Monte-Carlo sweep of the MJX closed loop.
+
+``nmpc-sweep CONFIG.toml --out DIR`` writes rows.csv, manifest.json, summary.json and
+breakdown.png to DIR (see ``nmpc_jax.sweep.runner``).  Flags override the config's [sweep] /
+[sim] entries.
 
     nmpc-sweep configs/push_64.toml --out outputs/sweep_push_64
     nmpc-sweep configs/push_1000.toml --out outputs/sweep_push_1000 --chunk-size 512
@@ -8,8 +10,10 @@ loop; writes rows.csv, manifest.json, summary.json and breakdown.png to DIR (see
     nmpc-sweep configs/push_64.toml --out DIR --summarize      # merge parts, no new trials
 
 Several hosts: start the same command on every host with --distributed (calls
-``jax.distributed.initialize()``; coordinator from the environment, e.g. SLURM) and run
-``--summarize`` once all have finished.
+``jax.distributed.initialize()``; coordinator, process count and id from the cluster
+environment, e.g. SLURM, or from --coordinator / --num-processes / --process-id), with --out on
+a shared file system; process p runs the chunks c with c mod P = p on its local devices and
+writes rows.p<p>.csv; run ``--summarize`` once all have finished.
 """
 
 from __future__ import annotations
@@ -36,6 +40,10 @@ def parse_args(argv=None):
     p.add_argument("--summarize", action="store_true", help="only (re)write the summary")
     p.add_argument("--distributed", action="store_true",
                    help="jax.distributed.initialize(); one part of the chunks per process")
+    p.add_argument("--coordinator", help="with --distributed: coordinator host:port (default: "
+                   "from the cluster environment, e.g. SLURM)")
+    p.add_argument("--num-processes", type=int, help="with --distributed")
+    p.add_argument("--process-id", type=int, help="with --distributed")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
 
@@ -60,7 +68,8 @@ def main(argv=None) -> dict:
 
     jax.config.update("jax_enable_x64", True)
     if args.distributed:
-        jax.distributed.initialize()
+        jax.distributed.initialize(coordinator_address=args.coordinator,
+                                   num_processes=args.num_processes, process_id=args.process_id)
     from nmpc_jax.sweep import runner
 
     try:
