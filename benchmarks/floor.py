@@ -14,7 +14,11 @@ estimates) this measures, in one process:
 * the measured times of ``jit(vmap(prepare))`` and ``jit(vmap(feedback))`` and the QP
   iterations (batch maximum, which is what a batched while loop runs).
 
-The floor is each phase's max(FLOPs / FLOP rate, bytes / bandwidth), the QP phase times the
+For one robot the sweeps are sequential: the time of a ``lax.scan`` step with almost no work
+(``measure_sequential_step``) times the 5 N steps of an IPM iteration times the iterations is
+the least a sequential-scan IPM can take on this device.
+
+The batch floor is each phase's max(FLOPs / FLOP rate, bytes / bandwidth), the QP phase times the
 measured iteration count: the time of this algorithm (same FLOPs, same iteration count) if every
 kernel ran at the device's measured rates and nothing but the sweeps' inputs and outputs went
 through memory.  XLA's own byte count of ``prepare`` (every unfused intermediate) is reported
@@ -35,6 +39,9 @@ from benchmarks import common
 from benchmarks.throughput import _batch_inputs
 from nmpc_jax import rti
 from nmpc_jax.types import NC, NU, NX, OCPData
+
+
+SWEEPS_PER_ITERATION = 5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,6 +81,20 @@ def measure_matmul_rate(count: int, dtype, repeats: int) -> dict:
     t = _median_time(fn, a, b, repeats=repeats)
     flops = 2.0 * count * (NX + NU) * NX * (NX + NU)
     return {"count": count, "flops": flops, "median_s": t, "flops_per_s": flops / t}
+
+
+def measure_sequential_step(N: int, dtype, repeats: int) -> dict:
+    """Seconds per step of a ``lax.scan`` over N stages whose body is one 12 x 12 matrix-vector
+    product and a tanh: the least a step of a sequential Riccati sweep costs on this device (loop
+    overhead and one kernel), whatever its arithmetic."""
+    m = jax.random.normal(jax.random.PRNGKey(2), (N, NX, NX), dtype) / NX
+    x = jnp.ones((NX,), dtype)
+
+    def sweep(mats, v):
+        return jax.lax.scan(lambda c, a: (jnp.tanh(a @ c),) * 2, v, mats)
+
+    t = _median_time(jax.jit(sweep), m, x, repeats=max(repeats, 20))
+    return {"N": N, "median_s": t, "s_per_step": t / N}
 
 
 def _cost(compiled, robots: int) -> dict:
@@ -144,6 +165,7 @@ def run(config: FloorConfig, progress: bool = True) -> dict:
     note("device rates")
     bandwidth = measure_bandwidth(config.bandwidth_mib, dtype, config.repeats)
     matmul = measure_matmul_rate(config.batch * config.N, dtype, config.repeats)
+    sequential = measure_sequential_step(config.N, dtype, config.repeats)
 
     note("work per robot-step (XLA cost analysis)")
     ocp_c, state_c, x0_c = _batch_inputs(tick, config.cost_batch, config.noise, config.seed)
@@ -178,7 +200,8 @@ def run(config: FloorConfig, progress: bool = True) -> dict:
     measured_per_robot = t_step / config.batch
     result_row = {
         "N": config.N, "dtype": config.dtype, "batch": config.batch,
-        "rates": {"bandwidth": bandwidth, "batched_matmul": matmul},
+        "rates": {"bandwidth": bandwidth, "batched_matmul": matmul,
+                  "sequential_step": sequential},
         "work": {"prepare_xla_cost_analysis": prep_cost, "prepare_floor": prep_min,
                  "qp_iteration_hand_count": iteration_work},
         "measured": {
@@ -192,6 +215,10 @@ def run(config: FloorConfig, progress: bool = True) -> dict:
             "rti_step_s_per_robot": floor_step,
             "steps_per_s": None if not floor_step else 1.0 / floor_step,
             "measured_over_floor": None if not floor_step else measured_per_robot / floor_step,
+            # One robot: every IPM iteration makes 5 sequential sweeps over N stages (factorise,
+            # forward, vector pass, forward, costates), each step at least one loop step.
+            "single_robot_sweeps_s": SWEEPS_PER_ITERATION * config.N * sequential["s_per_step"]
+            * iterations,
         },
     }
     return common.report("floor", config, options, [result_row])
@@ -212,6 +239,10 @@ def print_report(report: dict) -> None:
         print(f"  measured: prepare {meas['prepare_s'] * 1e3:.2f} ms, feedback "
               f"{meas['feedback_s'] * 1e3:.2f} ms ({meas['qp_iterations_max']} QP iterations), "
               f"RTI step {meas['rti_step_s'] * 1e3:.2f} ms -> {meas['steps_per_s']:,.0f} steps/s")
+        seq = rates["sequential_step"]
+        print(f"  sequential sweep step (scan, one 12x12 matvec): {seq['s_per_step'] * 1e6:.2f} us"
+              f" -> one robot's {SWEEPS_PER_ITERATION} N-step sweeps x {meas['qp_iterations_max']}"
+              f" iterations >= {floor['single_robot_sweeps_s'] * 1e3:.2f} ms")
         if floor["steps_per_s"]:
             print(f"  floor: {floor['steps_per_s']:,.0f} steps/s; measured / floor = "
                   f"{floor['measured_over_floor']:.1f}x")
