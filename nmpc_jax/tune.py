@@ -353,7 +353,12 @@ def train(step_fn: Callable, data, options: TuneOptions, *, progress: bool = Tru
             break
         updates, state = opt.update(jnp.asarray(grad), state, theta)
         theta = project(optax.apply_updates(theta, updates), options.log_bound)
-    return {"theta": theta, "best_theta": best[1], "best_loss": best[0], "history": history}
+    last = history[-1]
+    stopped = None if last["finite"] else (
+        f"non-finite loss or gradient at step {last['step']} (loss {last['loss']}); the weights "
+        f"of the lowest finite loss are kept")
+    return {"theta": theta, "best_theta": best[1], "best_loss": best[0], "history": history,
+            "stopped": stopped}
 
 
 def write_learning_curve(history: list[dict], parameters, out_dir) -> None:
@@ -466,7 +471,8 @@ def run(config, out_dir, options: TuneOptions, objective=None, *, evaluate_held_
     info = {"plant": options.plant, "gradient": options.gradient,
             "train_trials": options.train_trials, "train_seed": options.train_seed,
             "steps": options.steps, "best_training_loss": result["best_loss"],
-            "initial_training_loss": result["history"][0]["loss"]}
+            "initial_training_loss": result["history"][0]["loss"],
+            "stopped_early": result["stopped"]}
     path = out / "tuned_weights.json"
     save_weights(path, tuned, result["best_theta"], options.parameters, info)
     report = {"options": dataclasses.asdict(options), "train_s": train_s, **info,

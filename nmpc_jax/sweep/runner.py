@@ -122,7 +122,7 @@ def make_trials(config: SweepConfig, samples: dict[str, np.ndarray], rows: np.nd
         if name in values:
             fields[name] = jnp.asarray(np.asarray(values[name], float), default.dtype)
         else:
-            fields[name] = jnp.broadcast_to(default, (n,) + default.shape)
+            fields[name] = jax.tree.map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), default)
     generators = [_generator(config.sim["scene"], str(g)) for g in s["gait"]]
     gens = jax.tree.map(lambda *a: jnp.stack(a), *generators)
     return Trial(**fields), gens
