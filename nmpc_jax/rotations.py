@@ -106,7 +106,8 @@ def skew(v: Array) -> Array:
 def rotation_vector(rot: Array) -> Array:
     """e(R): the rotation vector (axis * angle) of a rotation matrix, angle in [0, pi).
 
-    Uses the skew part with a series for small angles so it stays smooth at the identity.
+    Uses the skew part w with the series angle / sin(angle) = 1 + |w|^2 / 6 for small angles, so
+    it stays smooth at the identity, derivatives included (|w| is never evaluated at w = 0).
     """
     w = 0.5 * jnp.stack(
         [rot[..., 2, 1] - rot[..., 1, 2], rot[..., 0, 2] - rot[..., 2, 0],
@@ -114,11 +115,11 @@ def rotation_vector(rot: Array) -> Array:
         axis=-1,
     )
     cos_angle = jnp.clip(0.5 * (jnp.trace(rot, axis1=-2, axis2=-1) - 1.0), -1.0, 1.0)
-    sin_angle = jnp.linalg.norm(w, axis=-1)
-    angle = jnp.arctan2(sin_angle, cos_angle)
-    small = sin_angle < 1e-6
-    safe_sin = jnp.where(small, 1.0, sin_angle)
-    scale = jnp.where(small, 1.0 + angle**2 / 6.0, angle / safe_sin)
+    sin_squared = jnp.sum(w**2, axis=-1)
+    small = sin_squared < 1e-12
+    sin_angle = jnp.sqrt(jnp.where(small, 1.0, sin_squared))
+    scale = jnp.where(small, 1.0 + sin_squared / 6.0,
+                      jnp.arctan2(sin_angle, cos_angle) / sin_angle)
     return w * scale[..., None]
 
 

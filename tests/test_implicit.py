@@ -359,3 +359,21 @@ def test_rti_gradient_matches_central_differences(rti_case, name):
         analytic = float(jnp.vdot(get(g_ocp), v))
     fd = (f(EPS) - f(-EPS)) / (2 * EPS)
     assert _rel(analytic, fd) <= 1e-4, (analytic, fd)
+
+
+# ------------------------------------------------------------------------------------------
+# Closed loop
+# ------------------------------------------------------------------------------------------
+
+
+def test_rotation_vector_derivative_at_identity():
+    """The WBC's orientation error e(R_b^T R_d) is exactly zero when the plan starts at the
+    measured state; its derivative there must be finite (it is the identity map)."""
+    from nmpc_jax.rotations import rotation_matrix, rotation_vector
+
+    f = lambda e: rotation_vector(rotation_matrix(e))  # noqa: E731
+    for jac in (jax.jacfwd, jax.jacrev):
+        np.testing.assert_allclose(jac(f)(jnp.zeros(3)), np.eye(3), atol=1e-12)
+    e = jnp.asarray([0.1, -0.2, 0.3])
+    fd = np.stack([(f(e + EPS * d) - f(e - EPS * d)) / (2 * EPS) for d in np.eye(3)], axis=1)
+    np.testing.assert_allclose(jax.jacfwd(f)(e), fd, rtol=1e-8, atol=1e-9)
