@@ -190,3 +190,26 @@ def test_reverse_gradient_equals_forward(problem):
     v_r, g_r = rev_fn(theta, rev_data)
     assert float(v_r) == pytest.approx(float(v_f), rel=1e-12)
     np.testing.assert_allclose(np.asarray(g_r), np.asarray(g_f), rtol=1e-6)
+
+
+@pytest.mark.slow
+def test_mjx_forward_gradient_matches_central_differences():
+    """Forward mode through the MJX closed loop (RTI, WBC QP, MJX physics with contacts): 0.4 s
+    with a push, two trials.  Discrete events (contact detection, gait re-synchronisation) are
+    not differentiated, so the derivative is that of the smooth pieces between them; with
+    steps small enough not to cross an event, central differences agree to about 1 %."""
+    cfg = config_lib.from_dict({
+        "sim": {"seconds": 0.4, "settle": 0.2},
+        "factors": {"push_magnitude": 100.0, "push_start": 0.1, "push_duration": 0.2,
+                    "push_direction_deg": {"dist": "uniform", "low": 0.0, "high": 360.0}}})
+    options = tune.TuneOptions(parameters=PARAMETERS, plant="mjx", train_trials=2)
+    step_fn, data = tune.training_problem(cfg, options)
+    theta = jnp.asarray([0.2, -0.1])
+    value, grad = step_fn(theta, data)
+    assert np.all(np.isfinite(np.asarray(grad))), (
+        "non-finite forward-mode gradient through the MJX loop (a norm at zero, e.g. "
+        "rotations.rotation_vector at the identity)")
+    h = 1e-5
+    fd = [(float(step_fn(theta + h * e, data)[0]) - float(step_fn(theta - h * e, data)[0]))
+          / (2 * h) for e in np.eye(2)]
+    np.testing.assert_allclose(np.asarray(grad), fd, rtol=3e-2)
