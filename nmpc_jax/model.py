@@ -80,6 +80,35 @@ def scene_spec(scene: str = "flat") -> mujoco.MjSpec:
     return mujoco.MjSpec.from_file(SCENES[scene])
 
 
+# Where unused box slots of ``box_scene`` are parked: far below the floor, out of every contact.
+PARKED_BOX_Z = -10.0
+BOX_GEOM_PREFIX = "box"
+
+
+def box_scene(num_boxes: int, scene: str = "flat") -> mujoco.MjModel:
+    """``scene`` with ``num_boxes`` terrain boxes ``box0`` ... whose poses and sizes are set per
+    trial (``sim.rollout.Trial.boxes``, traced): a fixed set of geoms, so trials with different
+    box layouts (pallets, a moved pallet) run in one vmapped MJX program.  The boxes are parked
+    at z = PARKED_BOX_Z until a trial places them."""
+    if not isinstance(num_boxes, int) or num_boxes < 1:
+        raise ValueError(f"num_boxes must be a positive int, got {num_boxes!r}.")
+    spec = add_boxes(scene_spec(scene), np.tile([0.0, 0.0, PARKED_BOX_Z], (num_boxes, 1)),
+                     np.full((num_boxes, 3), 0.01))
+    return spec.compile()
+
+
+def box_geometry(center: Array, size: Array, height: Array, yaw: Array):
+    """MJCF pose and half sizes of terrain boxes standing on z = 0 (``terrain.Box`` fields):
+    center (n, 2), size (n, 2) (length, width), height (n,) top face, yaw (n,)  ->
+    pos (n, 3), half sizes (n, 3), quat (n, 4) (w, x, y, z)."""
+    half_h = 0.5 * jnp.asarray(height)
+    pos = jnp.concatenate([jnp.asarray(center), half_h[..., None]], axis=-1)
+    half = jnp.concatenate([0.5 * jnp.asarray(size), half_h[..., None]], axis=-1)
+    zeros = jnp.zeros_like(yaw)
+    quat = jnp.stack([jnp.cos(0.5 * yaw), zeros, zeros, jnp.sin(0.5 * yaw)], axis=-1)
+    return pos, half, quat
+
+
 def put_model(mj_model: mujoco.MjModel):
     """The MJX model (``mjx.put_model``) of a MuJoCo C model."""
     from mujoco import mjx
@@ -98,6 +127,7 @@ class ModelIndices:
     haa_joints:     joint ids of the HAA joints                            (4,)
     joint_qpos:     qpos addresses of the 12 leg joints (7..18)            (12,)
     joint_dofs:     dof addresses of the 12 leg joints (6..17)             (12,)
+    box_geoms:      geom ids of the terrain boxes box0, box1, ... (``box_scene``)
     """
 
     trunk_body: int
@@ -107,6 +137,7 @@ class ModelIndices:
     haa_joints: tuple
     joint_qpos: tuple
     joint_dofs: tuple
+    box_geoms: tuple = ()
 
 
 def model_indices(mj_model: mujoco.MjModel) -> ModelIndices:
@@ -126,7 +157,15 @@ def model_indices(mj_model: mujoco.MjModel) -> ModelIndices:
         haa_joints=tuple(oid(obj.mjOBJ_JOINT, f"{leg}_HAA") for leg in LEG_NAMES),
         joint_qpos=tuple(int(mj_model.jnt_qposadr[j]) for j in joints),
         joint_dofs=tuple(int(mj_model.jnt_dofadr[j]) for j in joints),
+        box_geoms=tuple(_numbered(mj_model, obj.mjOBJ_GEOM, BOX_GEOM_PREFIX)),
     )
+
+
+def _numbered(mj_model: mujoco.MjModel, kind, prefix: str):
+    i = 0
+    while (g := mujoco.mj_name2id(mj_model, kind, f"{prefix}{i}")) >= 0:
+        yield int(g)
+        i += 1
 
 
 def standing_data(mj_model: mujoco.MjModel) -> mujoco.MjData:
@@ -286,6 +325,8 @@ __all__ = [
     "SRBDParameters",
     "add_boxes",
     "base_state",
+    "box_geometry",
+    "box_scene",
     "leg_joints",
     "load_model",
     "matrix_to_euler",

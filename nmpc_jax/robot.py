@@ -102,7 +102,8 @@ def parse_mjcf(path: str = HYQ_XML) -> dict:
         coms.append(pos + rot @ _floats(inertial.get("pos")))
         inertias.append(rot @ _full_inertia(_floats(inertial.get("fullinertia"))) @ rot.T)
         for child in body.findall("body"):
-            visit(child, rot @ _body_rotation(child, compiler), pos + rot @ _floats(child.get("pos")))
+            child_pos = pos + rot @ _floats(child.get("pos"))
+            visit(child, rot @ _body_rotation(child, compiler), child_pos)
 
     # Trunk frame = world frame of the keyframe, up to the trunk position (quaternion 1 0 0 0).
     if not np.allclose(qpos[3:7], [1.0, 0.0, 0.0, 0.0]):

@@ -177,3 +177,28 @@ def test_bad_input_raises_value_error(setup):
         generator_params(friction_coefficient=-0.1)
     with pytest.raises(ValueError, match="heightmap must be a terrain.Heightmap"):
         generate(x, feet, command, state, np.zeros((10, 10)), model, params, horizon=N)
+
+
+def test_foothold_offsets_move_swing_footholds(setup):
+    # Straight walk (no yaw rate, reference yaw 0.4): a nominal foothold offset o (CoM frame)
+    # moves every planned touchdown by R_z(0.4) o, and leaves stance feet in progress alone.
+    hm, model, x, feet = setup
+    offsets = np.array([[0.02, 0.11], [0.0, -0.12], [-0.03, 0.1], [0.01, -0.09]])
+    base, _ = generate_jit(x, feet, make_command((0.1, 0.0), 0.0), gait.initial_state(0.0), hm,
+                           model, generator_params(gait.walk()), horizon=N)
+    moved, _ = generate_jit(x, feet, make_command((0.1, 0.0), 0.0), gait.initial_state(0.0), hm,
+                            model, generator_params(gait.walk(), foothold_offsets=offsets),
+                            horizon=N)
+    c, s = math.cos(0.4), math.sin(0.4)
+    shift = offsets @ np.array([[c, s], [-s, c]])  # rows R_z o
+    delta = np.asarray(moved.foot_positions - base.foot_positions)
+    flags = np.asarray(base.contact_flags)
+    first_swing = np.argmax(flags < 0.5, axis=0)
+    for leg in range(4):
+        k = np.arange(N)
+        later = k >= first_swing[leg]
+        np.testing.assert_allclose(delta[later, leg, :2], np.broadcast_to(shift[leg], (
+            later.sum(), 2)), atol=1e-9)
+        np.testing.assert_allclose(delta[~later, leg], 0.0, atol=1e-12)
+    with pytest.raises(ValueError, match="foothold_offsets"):
+        generator_params(foothold_offsets=np.zeros((4, 3)))

@@ -1,8 +1,10 @@
-"""MJX closed loop (nmpc_jax.sim): standing, a short crawl, vmap = single trials, ZMP margin (9).
+"""MJX closed loop (nmpc_jax.sim): standing, a short crawl onto a pallet, terrain boxes per
+trial, vmap = single trials, the MuJoCo C path = the MJX path, ZMP margin (9).
 
 One jitted program per configuration is shared by all tests of the module (two compiles, about
-35 s each on the 2-core CPU): a batch of two trials (standing / crawling, different friction,
-mass and push) and the same program unbatched.
+35-60 s each on the 2-core CPU): a batch of two trials in a scene with two terrain boxes
+(standing with the boxes parked / crawling onto a 6 cm pallet, different friction, mass and
+push) and the same program unbatched.
 """
 
 import jax
@@ -10,24 +12,36 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from nmpc_jax import model
+from nmpc_jax import model, terrain
 from nmpc_jax.reference import gait as gait_lib
 from nmpc_jax.sim import metrics, rollout
 
 TICKS = 75  # 3 s
+PALLET_HEIGHT = 0.06
+# Two box slots: a pallet 1 m x 1.2 m whose rear face is 5 cm in front of the front feet, and
+# boxes parked far away (off the map).
+PALLET = terrain.Box(jnp.asarray([[0.92, 0.0], [100.0, 0.0]]),
+                     jnp.asarray([[1.0, 1.2], [0.1, 0.1]]),
+                     jnp.asarray([PALLET_HEIGHT, 0.05]), jnp.zeros(2))
+PARKED = terrain.Box(jnp.asarray([[100.0, 0.0], [101.0, 0.0]]), jnp.full((2, 2), 0.1),
+                     jnp.full((2,), 0.05), jnp.zeros(2))
 
 
 @pytest.fixture(scope="module")
 def setup():
-    m = model.load_model("flat")
+    m = model.box_scene(2)
     run = rollout.make_rollout(m, rollout.SimConfig(ticks=TICKS, log_every=2))
-    stand = rollout.default_controller(m, gait_lib.stand())
-    walk = rollout.default_controller(m, gait_lib.walk())
+    ground = terrain.flat(x_range=(-1.0, 3.0))
+    stand = rollout.default_controller(m, gait_lib.stand(), heightmap=ground)
+    walk = rollout.default_controller(
+        m, gait_lib.walk(), heightmap=terrain.add_boxes(ground, jax.tree.map(lambda a: a[:1],
+                                                                             PALLET)))
     trials = [
-        rollout.make_trial(((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)), command_times=(0.0, 0.2)),
+        rollout.make_trial(((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)), command_times=(0.0, 0.2),
+                           boxes=PARKED),
         rollout.make_trial(((0.0, 0.0, 0.0), (0.1, 0.0, 0.0)), command_times=(0.0, 0.2),
                            push_force=(0.0, 40.0, 0.0), push_start=1.5, push_duration=0.2,
-                           friction=0.9, mass_scale=1.03),
+                           friction=0.9, mass_scale=1.03, boxes=PALLET),
     ]
     controllers = [stand, walk]
     stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
@@ -68,6 +82,25 @@ def test_short_crawl_walks_without_falling(setup):
     assert s["max_cone_violation_wbc_N"] <= 1e-6
 
 
+def test_terrain_boxes_per_trial(setup):
+    # One vmapped program, two box layouts: the crawler's front feet stand on its pallet (and
+    # the plan put them there), the standing robot's parked boxes change nothing.
+    m, single, _, controllers, batched = setup
+    crawl, standing = _trial(batched, 1), _trial(batched, 0)
+    r = float(m.geom_size[model.model_indices(m).foot_geoms[0], 0])
+    feet_z = np.asarray(crawl.foot_positions[-1, :, 2])
+    on_pallet = np.asarray(crawl.measured_contacts[-1, :2]) > 0.5
+    assert on_pallet.any()
+    np.testing.assert_allclose(feet_z[:2][on_pallet], PALLET_HEIGHT + r, atol=5e-3)
+    np.testing.assert_allclose(feet_z[2:], r, atol=5e-3)
+    # Stage-0 footholds: the measured contact point of a stance foot, the heightmap of a swing.
+    np.testing.assert_allclose(np.asarray(crawl.planned_feet[-1, :2, 2]), PALLET_HEIGHT,
+                               atol=5e-3)
+    np.testing.assert_allclose(np.asarray(standing.foot_positions[:, :, 2]), r, atol=2e-3)
+    with pytest.raises(ValueError, match="box geoms"):
+        jax.eval_shape(single, rollout.make_trial(), controllers[0])
+
+
 def test_vmap_equals_single_trials(setup):
     _, single, trials, controllers, batched = setup
     for i, (trial, controller) in enumerate(zip(trials, controllers)):
@@ -75,6 +108,37 @@ def test_vmap_equals_single_trials(setup):
         for name, a, b in zip(alone._fields, alone, _trial(batched, i)):
             np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), atol=1e-6,
                                        rtol=0, err_msg=f"trial {i}, {name}")
+
+
+@pytest.mark.slow
+def test_mujoco_c_path_equals_mjx(setup):
+    # Slow: four more jitted programs (RTI tick, WBC update, PD, init) and a Python loop.
+    # Same controller, MuJoCo C physics (mj_step) instead of mjx.step: over 0.24 s of the
+    # crawl trial (friction 0.9, trunk mass x 1.03) the logs agree with the MJX batch.
+    from nmpc_jax.sim.mujoco_c import make_mujoco_rollout
+
+    m, _, trials, controllers, batched = setup
+    ticks = 6
+    run_c = make_mujoco_rollout(m, rollout.SimConfig(ticks=TICKS, log_every=2))
+    log_c = run_c(trials[1], controllers[1], ticks=ticks)
+    mjx_single = _trial(batched, 1)
+    samples = ticks * 5
+    assert log_c.time.shape == (samples,)
+    for name, a in zip(log_c._fields, log_c):
+        b = getattr(mjx_single, name)
+        b = b[:ticks] if name in ("tick_time", "planned_forces", "planned_flags", "planned_feet",
+                                  "zmp_margin_plan", "rti_status", "qp_iterations",
+                                  "gait_phase") else b[:samples]
+        np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), atol=1e-8,
+                                   err_msg=name)
+    # The push reaches the C trunk (world force at its CoM) inside its window only.
+    applied = []
+    pushed = trials[1]._replace(push_start=jnp.asarray(0.01), push_duration=jnp.asarray(0.02))
+    run_c(pushed, controllers[1], ticks=1,
+          callback=lambda d, t: applied.append(d.xfrc_applied[1, :3].copy()))
+    applied = np.asarray(applied)
+    np.testing.assert_allclose(applied[10:30], np.broadcast_to([0.0, 40.0, 0.0], (20, 3)))
+    assert np.all(applied[:10] == 0.0) and np.all(applied[30:] == 0.0)
 
 
 def test_zmp_margin_hand_computed_polygons():

@@ -21,7 +21,8 @@ The z reference and the vertical velocity reference are not tracked (weight 0, T
 holds the current height and v_z = 0, which keeps x_ref usable as an initial guess.
 
 Force reference: m g / n_stance on f_z of each stance foot (``nmpc_jax.ocp.force_reference``).
-Contact sequence: eq. (11) from the gait counter (``gait``); footholds, normals: (12)-(13) and the
+Contact sequence: eq. (11) from the gait counter (``gait``); footholds, normals: (12)-(13) (with
+the hips moved by ``foothold_offsets``, the nominal stance of the robot) and the
 foothold adaptation (``stepping``); mu per foot from the parameters.
 """
 
@@ -74,6 +75,9 @@ class GeneratorParams(NamedTuple):
     hip_to_foot_ref:      C p_hf^ref of the mobility cost (2c) [m]           (4, 3)
     control_period:       time between two calls [s] (gait counter advance)  ()
     sync_window:          early / late touchdown window, fraction of swing  ()
+    foothold_offsets:     nominal foothold of each leg relative to its hip, x-y
+                          in the CoM frame [m]: h of (13) becomes h + R_z(psi)
+                          times this offset (0: the paper's foot under the hip) (4, 2)
     """
 
     gait: GaitParams
@@ -85,6 +89,7 @@ class GeneratorParams(NamedTuple):
     hip_to_foot_ref: Array
     control_period: Array
     sync_window: Array
+    foothold_offsets: Array
 
 
 def make_command(velocity=(0.0, 0.0), yaw_rate=0.0, dtype=jnp.float64) -> Command:
@@ -103,6 +108,7 @@ def generator_params(
     hip_to_foot_ref=DEFAULT_HIP_TO_FOOT,
     control_period=DEFAULT_DT,
     sync_window=gait_lib.DEFAULT_SYNC_WINDOW,
+    foothold_offsets=(0.0, 0.0),
     dtype=jnp.float64,
 ) -> GeneratorParams:
     """GeneratorParams with the paper's defaults (walk gait, mu = 0.7, 0 <= f_z <= 500 N,
@@ -114,6 +120,9 @@ def generator_params(
     gait = gait_lib.walk(dtype=dtype) if gait is None else gait
     if step_scale is None:
         step_scale = stepping.neutral_step_scale(gait)
+    if np.shape(foothold_offsets) not in ((2,), (NUM_FEET, 2)):
+        raise ValueError(f"foothold_offsets must have shape (2,) or ({NUM_FEET}, 2) (x-y per "
+                         f"leg), got {np.shape(foothold_offsets)}.")
     params = GeneratorParams(
         gait=jax.tree.map(lambda a: jnp.asarray(a, dtype), gait),
         step_scale=jnp.broadcast_to(jnp.asarray(step_scale, dtype), (NUM_FEET,)),
@@ -124,6 +133,7 @@ def generator_params(
         hip_to_foot_ref=jnp.broadcast_to(jnp.asarray(hip_to_foot_ref, dtype), (NUM_FEET, 3)),
         control_period=jnp.asarray(control_period, dtype),
         sync_window=jnp.asarray(sync_window, dtype),
+        foothold_offsets=jnp.broadcast_to(jnp.asarray(foothold_offsets, dtype), (NUM_FEET, 2)),
     )
     validate_params(params)
     return params
@@ -148,6 +158,7 @@ def validate_params(params: GeneratorParams) -> None:
         "hip_to_foot_ref": (params.hip_to_foot_ref, (NUM_FEET, 3)),
         "control_period": (params.control_period, ()),
         "sync_window": (params.sync_window, ()),
+        "foothold_offsets": (params.foothold_offsets, (NUM_FEET, 2)),
     }
     for name, (value, shape) in shapes.items():
         if np.shape(value) != shape:
@@ -276,9 +287,12 @@ def generate(
     # m g / n_stance is consistent with zero moment.  With the real hips (the CoM of HyQ lies a
     # few cm ahead of their centroid) every stance would be biased backwards and the NMPC, which
     # weighs force tracking against velocity tracking, settles at a slower speed than commanded.
+    # The nominal footholds may sit beside the hips (``foothold_offsets``, e.g. the stance width
+    # of the robot's default configuration); the offsets are in the CoM frame, like the hips.
     stepping_hips = hip_offsets - jnp.concatenate(
         [jnp.mean(hip_offsets[..., :2], axis=-2, keepdims=True),
-         jnp.zeros_like(hip_offsets[..., :1, 2:])], axis=-1)
+         jnp.zeros_like(hip_offsets[..., :1, 2:])], axis=-1) + jnp.concatenate(
+        [params.foothold_offsets, jnp.zeros_like(params.foothold_offsets[:, :1])], axis=-1)
     footholds = stepping.plan_footholds(
         x_ref,
         contact_flags,

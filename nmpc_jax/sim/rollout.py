@@ -37,14 +37,14 @@ from mujoco import mjx
 
 from nmpc_jax import ocp as ocp_lib
 from nmpc_jax import rti, terrain, wbc
-from nmpc_jax.model import ModelIndices, SRBDParameters, leg_joints, model_indices
+from nmpc_jax.model import ModelIndices, SRBDParameters, box_geometry, leg_joints, model_indices
 from nmpc_jax.model import matrix_to_euler, quaternion_to_matrix, srbd_parameters, srbd_state
 from nmpc_jax.model import standing_data
 from nmpc_jax.reference import gait as gait_lib
 from nmpc_jax.reference import generator
 from nmpc_jax.sim import metrics
 from nmpc_jax.terrain import Heightmap
-from nmpc_jax.types import NUM_FEET, Array, OCPData, Weights
+from nmpc_jax.types import NUM_FEET, Array, OCPData, StageData, Trajectory, Weights
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,6 +96,11 @@ class Trial(NamedTuple):
     friction:       sliding friction of every terrain and foot geom (MuJoCo takes the
                     max of a pair)                                                     ()
     mass_scale:     factor on the trunk mass and inertia of the plant (not of the MPC) ()
+    boxes:          terrain boxes of the plant, a ``terrain.Box`` with leading axis B:
+                    center (B, 2), size (B, 2), height (B,) top face on z = 0, yaw (B,);
+                    B = the number of box geoms of the scene (``model.box_scene``), 0 for
+                    scenes without boxes.  The controller's heightmap is separate
+                    (``ControllerParams.heightmap``, e.g. ``terrain.add_boxes``).
     """
 
     command_times: Array
@@ -105,12 +110,14 @@ class Trial(NamedTuple):
     push_duration: Array
     friction: Array
     mass_scale: Array
+    boxes: terrain.Box
 
 
 def make_trial(commands=((0.0, 0.0, 0.0),), command_times=None, push_force=(0.0, 0.0, 0.0),
                push_start=0.0, push_duration=0.0, friction=1.0, mass_scale=1.0,
-               dtype=jnp.float64) -> Trial:
-    """A Trial; ``command_times`` defaults to one segment per second (0, 1, 2, ...)."""
+               boxes: terrain.Box | None = None, dtype=jnp.float64) -> Trial:
+    """A Trial; ``command_times`` defaults to one segment per second (0, 1, 2, ...); ``boxes``
+    (``terrain.Box``, leading axis B) default to none (B = 0)."""
     commands = jnp.atleast_2d(jnp.asarray(commands, dtype))
     if commands.shape[-1] != 3:
         raise ValueError(f"commands must have shape (K, 3) (v_x, v_y, omega_z), got "
@@ -121,8 +128,17 @@ def make_trial(commands=((0.0, 0.0, 0.0),), command_times=None, push_force=(0.0,
     if times.shape != (k,):
         raise ValueError(f"command_times must have shape ({k},), got {times.shape}.")
     a = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    if boxes is None:
+        boxes = terrain.Box(jnp.zeros((0, 2), dtype), jnp.zeros((0, 2), dtype),
+                            jnp.zeros((0,), dtype), jnp.zeros((0,), dtype))
+    boxes = jax.tree.map(a, boxes)
+    b = boxes.center.shape[0] if boxes.center.ndim == 2 else -1
+    if (boxes.center.shape, boxes.size.shape, boxes.height.shape, boxes.yaw.shape) != (
+            (b, 2), (b, 2), (b,), (b,)):
+        raise ValueError("boxes must be a terrain.Box with a leading axis B: center (B, 2), "
+                         "size (B, 2), height (B,), yaw (B,) (terrain.pallet_boxes).")
     return Trial(times, commands, a(push_force), a(push_start), a(push_duration), a(friction),
-                 a(mass_scale))
+                 a(mass_scale), boxes)
 
 
 class ControllerParams(NamedTuple):
@@ -201,66 +217,98 @@ class _Carry(NamedTuple):
     command: wbc.WBCCommand
 
 
+class _TickPlan(NamedTuple):
+    trajectory: Trajectory
+    stage: StageData
+    phase: Array  # gait counter at the tick (after re-synchronisation)
+    command: Array  # (v_x, v_y, omega_z) in force
+
+
+class _Loop(NamedTuple):
+    """The pieces of one trial's closed loop (shared by the MJX scan and the MuJoCo C path)."""
+
+    model: mjx.Model  # the trial's plant
+    carry0: _Carry
+    tick_plan: Callable  # (carry, k) -> (carry, _TickPlan, tick log)
+    wbc_command: Callable  # (carry, j, k, _TickPlan) -> (WBCCommand, _Feet, log)
+    torque: Callable  # (WBCCommand, qpos, qvel) -> tau (12,), the 1 kHz PD
+    push: Callable  # t -> world force on the trunk (3,)
+
+
 def default_controller(mj_model: mujoco.MjModel, gait: gait_lib.GaitParams | None = None,
                        heightmap: Heightmap | None = None, horizon: int = 50,
-                       dtype=jnp.float64) -> ControllerParams:
-    """Paper defaults: WBC of section VIII-A, generator defaults (walk), Table 2 weights; the
-    mobility reference C p_hf^ref of (2c) is the hip-to-contact-point height of the MJCF's
-    "stand" keyframe, (0, 0, -0.599) m, instead of the paper's -0.55 m (HyQ's own stance), so
-    the NMPC keeps the robot at the standing height it starts from (with -0.55 it lowers the
-    trunk by 5 cm)."""
+                       dtype=jnp.float64, stance: str = "keyframe") -> ControllerParams:
+    """Paper defaults: WBC of section VIII-A, generator defaults (walk), Table 2 weights.
+
+    The nominal stance comes from the MJCF's "stand" keyframe (HyQ's default configuration,
+    Fig. 3): the mobility reference C p_hf^ref of (2c) is the hip-to-contact-point vector of the
+    keyframe, (0, +-0.117, -0.599) m, instead of the paper's (0, 0, -0.55) m (HyQ's own
+    stance; with -0.55 the NMPC lowers the trunk by 5 cm from the height it starts at), and the
+    footholds (13) are placed at that stance width (``foothold_offsets`` = its x-y part): with
+    the feet under the HAA joints the support polygon is 0.38 m wide instead of the standing
+    0.65 m, which halves the lateral push HyQ can take.  ``stance='hip'``: footholds under the
+    hips (the paper's (13) as written), mobility reference (0, 0, keyframe height).
+    """
+    if stance not in ("keyframe", "hip"):
+        raise ValueError(f"stance must be 'keyframe' or 'hip', got {stance!r}.")
     idx = model_indices(mj_model)
     data = standing_data(mj_model)
-    hip_z = float(np.mean([data.xanchor[j][2] for j in idx.haa_joints]))
-    contact_z = float(np.mean(data.site_xpos[list(idx.foot_sites), 2])) - float(
-        mj_model.geom_size[idx.foot_geoms[0], 0])
+    rot = data.xmat[idx.trunk_body].reshape(3, 3)
+    haa = np.stack([data.xanchor[j] for j in idx.haa_joints])
+    contact = data.site_xpos[list(idx.foot_sites)] - np.array(
+        [0.0, 0.0, float(mj_model.geom_size[idx.foot_geoms[0], 0])])
+    hip_to_foot = (contact - haa) @ rot  # trunk (= CoM) frame
+    if stance == "hip":
+        hip_to_foot = hip_to_foot * np.array([0.0, 0.0, 1.0])
     return ControllerParams(
         wbc=wbc.default_params(dtype),
         generator=generator.generator_params(
-            gait, hip_to_foot_ref=(0.0, 0.0, contact_z - hip_z), dtype=dtype),
+            gait, hip_to_foot_ref=hip_to_foot, foothold_offsets=hip_to_foot[:, :2], dtype=dtype),
         weights=ocp_lib.default_weights(horizon, dtype),
         heightmap=terrain.flat(dtype=dtype) if heightmap is None else heightmap,
     )
 
 
 def _contact_slots(mj_model: mujoco.MjModel, indices: ModelIndices):
-    """Static contact slot and efc address of each foot in MJX's fixed contact list."""
+    """Static contact slots and efc addresses of each foot in MJX's fixed contact list: one slot
+    per terrain geom (floor, boxes), (4, G) each."""
     d = standing_data(mj_model)
     dx = jax.jit(mjx.forward)(mjx.put_model(mj_model), mjx.put_data(mj_model, d))
     contact = dx._impl.contact
     geom1 = np.asarray(contact.geom1)
     geom2 = np.asarray(contact.geom2)
-    slots = []
-    for g in indices.foot_geoms:
-        hits = np.flatnonzero((geom1 == g) | (geom2 == g))
-        if len(hits) != 1:
-            raise ValueError(
-                f"foot geom {g} must have exactly one contact slot (one terrain geom), found "
-                f"{len(hits)}; only flat-floor scenes are supported by the contact readout.")
-        if geom2[hits[0]] != g:
-            raise ValueError("expected the foot to be geom2 of its contact pair.")
-        slots.append(int(hits[0]))
+    slots = [np.flatnonzero((geom1 == g) | (geom2 == g)) for g in indices.foot_geoms]
+    counts = {len(h) for h in slots}
+    if len(counts) != 1 or 0 in counts:
+        raise ValueError(
+            f"every foot must have the same number (>= 1) of contact slots, one per terrain "
+            f"geom; found {[len(h) for h in slots]}.")
+    slots = np.stack(slots)
     if not np.all(np.asarray(contact.dim)[slots] == 3):
         raise ValueError("foot contacts must have condim 3.")
     efc = np.asarray(contact.efc_address)[slots]
-    return tuple(slots), tuple(int(e) for e in efc)
+    return tuple(map(tuple, slots.tolist())), tuple(map(tuple, efc.tolist()))
 
 
 def _foot_contacts(d: mjx.Data, slots, efc_addresses, threshold):
-    """Detected contacts (4,) and contact forces on the feet (12,) world, pyramidal cones."""
+    """Detected contacts (4,) (any terrain geom within ``threshold``) and the contact forces on
+    the feet (12,) world (sum over the terrain geoms), pyramidal cones."""
     contact = d._impl.contact
-    idx = jnp.asarray(slots)
+    idx = jnp.asarray(slots)  # (4, G)
     dist = contact.dist[idx]
-    frame = contact.frame[idx]  # (4, 3, 3) rows: normal, tangent 1, tangent 2
+    frame = contact.frame[idx]  # (4, G, 3, 3) rows: normal, tangent 1, tangent 2
     mu = contact.friction[idx, 0:2]
     efc = d._impl.efc_force
-    rows = jnp.stack([efc[jnp.asarray(efc_addresses) + r] for r in range(4)], axis=-1)  # (4, 4)
+    rows = jnp.stack([efc[jnp.asarray(efc_addresses) + r] for r in range(4)], axis=-1)
     # Pyramid edges n +- mu_1 t_1, n +- mu_2 t_2 (MuJoCo's pyramidal cone, condim 3).
     normal = jnp.sum(rows, axis=-1)
-    t1 = mu[:, 0] * (rows[:, 0] - rows[:, 1])
-    t2 = mu[:, 1] * (rows[:, 2] - rows[:, 3])
-    force = (normal[:, None] * frame[:, 0] + t1[:, None] * frame[:, 1] + t2[:, None] * frame[:, 2])
-    return (dist <= threshold).astype(dist.dtype), force.reshape(-1)
+    t1 = mu[..., 0] * (rows[..., 0] - rows[..., 1])
+    t2 = mu[..., 1] * (rows[..., 2] - rows[..., 3])
+    force = (normal[..., None] * frame[..., 0, :] + t1[..., None] * frame[..., 1, :]
+             + t2[..., None] * frame[..., 2, :])
+    # The pyramid's efc rows hold a force only when the contact is active (dist < margin).
+    measured = jnp.any(dist <= threshold, axis=-1)
+    return measured.astype(dist.dtype), jnp.sum(force, axis=1).reshape(-1)
 
 
 def _command_at(trial: Trial, t: Array) -> Array:
@@ -283,14 +331,9 @@ def _cast_like(new, old):
     return jax.tree.map(lambda a, b: a.astype(b.dtype) if hasattr(b, "dtype") else a, new, old)
 
 
-def make_rollout(mj_model: mujoco.MjModel, config: SimConfig,
-                 srbd: SRBDParameters | None = None) -> Callable[[Trial, ControllerParams], SimLog]:
-    """``run(trial, controller) -> SimLog``: the closed loop from the "stand" keyframe.
-
-    mj_model: a HyQ scene (``model.load_model('flat')``); srbd: the MPC's SRBD parameters
-    (default: computed from ``mj_model``, so plant and MPC agree on mass and CoM).  ``run`` is
-    pure: jit it, vmap it over trials (``in_axes=(0, None)``) or over both.
-    """
+def _make_loop(mj_model: mujoco.MjModel, config: SimConfig,
+               srbd: SRBDParameters | None = None) -> Callable[[Trial, ControllerParams], _Loop]:
+    """``loop(trial, controller) -> _Loop``: the closed loop's pieces for one trial."""
     indices = model_indices(mj_model)
     srbd = srbd_parameters(mj_model) if srbd is None else srbd
     slots, efc_addresses = _contact_slots(mj_model, indices)
@@ -316,13 +359,27 @@ def make_rollout(mj_model: mujoco.MjModel, config: SimConfig,
     def estimate(d: mjx.Data) -> Array:
         return srbd_state(d.qpos, d.qvel, srbd.com_in_trunk)
 
+    boxes = jnp.asarray(indices.box_geoms, jnp.int32)
+
     def plant(trial: Trial) -> mjx.Model:
         friction = mx0.geom_friction.at[:, 0].set(trial.friction)
         mass = mx0.body_mass.at[trunk].multiply(trial.mass_scale)
         inertia = mx0.body_inertia.at[trunk].multiply(trial.mass_scale)
-        return mx0.replace(geom_friction=friction, body_mass=mass, body_inertia=inertia)
+        m = mx0.replace(geom_friction=friction, body_mass=mass, body_inertia=inertia)
+        if trial.boxes.center.shape[0] != len(indices.box_geoms):
+            raise ValueError(
+                f"the trial has {trial.boxes.center.shape[0]} boxes, the scene "
+                f"{len(indices.box_geoms)} box geoms (model.box_scene).")
+        if indices.box_geoms:
+            pos, half, quat = box_geometry(*trial.boxes)
+            # rbound only matters for an optional broad phase; keep it consistent anyway.
+            m = m.replace(geom_pos=m.geom_pos.at[boxes].set(pos),
+                          geom_size=m.geom_size.at[boxes].set(half),
+                          geom_quat=m.geom_quat.at[boxes].set(quat),
+                          geom_rbound=m.geom_rbound.at[boxes].set(jnp.linalg.norm(half, axis=-1)))
+        return m
 
-    def run(trial: Trial, controller: ControllerParams) -> SimLog:
+    def loop(trial: Trial, controller: ControllerParams) -> _Loop:
         m = plant(trial)
         gen = controller.generator
         gait = gen.gait
@@ -342,24 +399,27 @@ def make_rollout(mj_model: mujoco.MjModel, config: SimConfig,
         carry0 = _Carry(d0, rti0, gait_lib.initial_state(0.0, dtype),
                         _Feet(sites0, sites0, flags0, flags0), zero_cmd)
 
-        def physics_step(d: mjx.Data, t: Array, command: wbc.WBCCommand) -> mjx.Data:
-            q = leg_joints(d.qpos, indices)
-            qd = leg_joints(d.qvel, indices, "dof")
+        def torque(command: wbc.WBCCommand, qpos: Array, qvel: Array) -> Array:
+            q = leg_joints(qpos, indices)
+            qd = leg_joints(qvel, indices, "dof")
             tau = wbc.total_torque(command, q, qd, controller.wbc)
             # After a fall the IK targets can be out of reach (NaN); zero torque keeps the
             # simulation finite so the rest of the log (and the batch) stays readable.
-            tau = jnp.where(jnp.isfinite(tau), tau, 0.0)
-            pushing = (t >= trial.push_start) & (t < trial.push_start + trial.push_duration)
-            xfrc = d.xfrc_applied.at[trunk, :3].set(jnp.where(pushing, trial.push_force, 0.0))
-            d_next = mjx.step(m, d.replace(ctrl=tau, xfrc_applied=xfrc))
-            return _cast_like(d_next, d)
+            return jnp.where(jnp.isfinite(tau), tau, 0.0)
 
-        def wbc_update(carry: _Carry, j, tick_index, plan: rti.Trajectory, stage, phase,
-                       command_now):
+        def push(t: Array) -> Array:
+            pushing = (t >= trial.push_start) & (t < trial.push_start + trial.push_duration)
+            return jnp.where(pushing, trial.push_force, 0.0)
+
+        def wbc_command(carry: _Carry, j, tick_index, plan: _TickPlan):
+            """WBC update j of tick ``tick_index`` at the state of ``carry.data`` (forwarded):
+            the command for the next ``wbc_every`` physics steps, the new foot memory, logs."""
+            stage, phase = plan.stage, plan.phase
             t0 = tick_index * tick_dt + j * wbc_dt
             tau_plan = j * wbc_dt
             d = carry.data
-            sample = wbc.sample_plan(plan.xs, plan.us, model_data.dt, tau_plan)
+            sample = wbc.sample_plan(plan.trajectory.xs, plan.trajectory.us, model_data.dt,
+                                     tau_plan)
             phase_now = jnp.mod(phase + tau_plan / gait.cycle_time, 1.0)
             flags = gait_lib.contact_flags(phase_now, gait)
             sites = d.site_xpos[foot_sites]
@@ -393,24 +453,16 @@ def make_rollout(mj_model: mujoco.MjModel, config: SimConfig,
             x = estimate(d)
             log = dict(
                 time=t0, qpos_base=d.qpos[0:7], qvel_base=d.qvel[0:6], state=x,
-                planned_state=sample.state, command=command_now, wbc_forces=cmd.forces,
+                planned_state=sample.state, command=plan.command, wbc_forces=cmd.forces,
                 contact_forces=contact_forces, foot_positions=sites, contact_flags=flags,
                 measured_contacts=measured,
                 zmp_margin_wbc=metrics.zmp_margin(cmd.forces, sites, flags),
                 wbc_qp_status=cmd.qp_status,
             )
+            return cmd, _Feet(anchor, touchdown, flags, anchored), log
 
-            def step(dd, i):
-                return physics_step(dd, t0 + i * physics_dt, cmd), None
-
-            d, _ = jax.lax.scan(step, d, jnp.arange(config.wbc_every))
-            # Kinematics, bias forces and contacts of the new state for the next update / tick.
-            d = _cast_like(mjx.forward(m, d), d)
-            nxt = carry._replace(data=d, feet=_Feet(anchor, touchdown, flags, anchored),
-                                 command=cmd)
-            return nxt, log
-
-        def tick(carry: _Carry, k):
+        def tick_plan(carry: _Carry, k):
+            """Reference generator + RTI at tick k from the state of ``carry.data``."""
             t = k * tick_dt
             d = carry.data  # forwarded at the end of the last WBC update
             x = estimate(d)
@@ -424,12 +476,6 @@ def make_rollout(mj_model: mujoco.MjModel, config: SimConfig,
             problem = OCPData(model_data, controller.weights, stage)
             rti_state, result = rti.rti_step(problem, carry.rti, x, config.rti)
             plan = result.trajectory
-
-            def inner(c, j):
-                return wbc_update(c, j, k, plan, stage, phase, command_now)
-
-            c, logs = jax.lax.scan(inner, carry, jnp.arange(config.wbc_per_tick))
-            logs = jax.tree.map(lambda a: a[::config.log_every], logs)
             u0 = plan.us[0]
             tick_log = dict(
                 tick_time=t, planned_forces=u0, planned_flags=stage.contact_flags[0],
@@ -439,10 +485,61 @@ def make_rollout(mj_model: mujoco.MjModel, config: SimConfig,
                 rti_status=result.status, qp_iterations=result.stats.iterations,
                 gait_phase=phase,
             )
-            c = c._replace(rti=rti.shift(rti_state), gait=gait_next)
+            nxt = carry._replace(rti=rti.shift(rti_state), gait=gait_next)
+            return nxt, _TickPlan(plan, stage, phase, command_now), tick_log
+
+        return _Loop(m, carry0, tick_plan, wbc_command, torque, push)
+
+    return loop
+
+
+def make_rollout(mj_model: mujoco.MjModel, config: SimConfig,
+                 srbd: SRBDParameters | None = None) -> Callable[[Trial, ControllerParams], SimLog]:
+    """``run(trial, controller) -> SimLog``: the closed loop from the "stand" keyframe.
+
+    mj_model: a HyQ scene (``model.load_model('flat')``); srbd: the MPC's SRBD parameters
+    (default: computed from ``mj_model``, so plant and MPC agree on mass and CoM).  ``run`` is
+    pure: jit it, vmap it over trials (``in_axes=(0, None)``) or over both.
+    """
+    loop = _make_loop(mj_model, config, srbd)
+    trunk = model_indices(mj_model).trunk_body
+    physics_dt = float(mj_model.opt.timestep)
+    tick_dt = ocp_lib.DEFAULT_DT
+    wbc_dt = config.wbc_every * physics_dt
+
+    def run(trial: Trial, controller: ControllerParams) -> SimLog:
+        fns = loop(trial, controller)
+        m = fns.model
+
+        def physics_step(d: mjx.Data, t: Array, command: wbc.WBCCommand) -> mjx.Data:
+            tau = fns.torque(command, d.qpos, d.qvel)
+            xfrc = d.xfrc_applied.at[trunk, :3].set(fns.push(t))
+            d_next = mjx.step(m, d.replace(ctrl=tau, xfrc_applied=xfrc))
+            return _cast_like(d_next, d)
+
+        def wbc_update(carry: _Carry, j, tick_index, plan: _TickPlan):
+            cmd, feet, log = fns.wbc_command(carry, j, tick_index, plan)
+            t0 = tick_index * tick_dt + j * wbc_dt
+
+            def step(dd, i):
+                return physics_step(dd, t0 + i * physics_dt, cmd), None
+
+            d, _ = jax.lax.scan(step, carry.data, jnp.arange(config.wbc_every))
+            # Kinematics, bias forces and contacts of the new state for the next update / tick.
+            d = _cast_like(mjx.forward(m, d), d)
+            return carry._replace(data=d, feet=feet, command=cmd), log
+
+        def tick(carry: _Carry, k):
+            carry, plan, tick_log = fns.tick_plan(carry, k)
+
+            def inner(c, j):
+                return wbc_update(c, j, k, plan)
+
+            c, logs = jax.lax.scan(inner, carry, jnp.arange(config.wbc_per_tick))
+            logs = jax.tree.map(lambda a: a[::config.log_every], logs)
             return c, (logs, tick_log)
 
-        _, (logs, tick_logs) = jax.lax.scan(tick, carry0, jnp.arange(config.ticks))
+        _, (logs, tick_logs) = jax.lax.scan(tick, fns.carry0, jnp.arange(config.ticks))
         flat = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), logs)
         return SimLog(**flat, **tick_logs)
 

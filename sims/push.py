@@ -1,0 +1,166 @@
+"""Lateral push while crawling (paper Fig. 12): ZMP margin (9) with the paper's weights and with
+R_z lowered 100x, HyQ in MJX under the NMPC + WBC.
+
+The robot crawls (walk gait of Fig. 6) at v_x = 0.1 m/s and is pushed laterally on the trunk
+CoM with ``--force`` N (world y) for ``--duration`` s from ``--start`` s.  One vmapped program
+runs every (weights, force) pair: Table 2 weights and R_z / 100, at ``--force`` and at each
+``--extra-force``.  Checks (JSON): with the paper's weights the robot keeps walking (no fall:
+trunk height > 0.35 m, |roll|, |pitch| < 0.5 rad); the mean ZMP margin of the planned u_0 over the
+three-leg support ticks (from 0.5 s to the end of the push or the fall) is smaller with R_z / 100.
+
+    python sims/push.py --out outputs                       # 200 N for 1 s at 2 s (Fig. 12)
+    python sims/push.py --force -200 --out outputs          # pushed to the right
+    python sims/push.py --seconds 3 --extra-force --out outputs   # short run (CI test)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import time
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from nmpc_jax import model  # noqa: E402
+from nmpc_jax.reference import gait as gait_lib  # noqa: E402
+from nmpc_jax.sim import rollout  # noqa: E402
+
+R_Z_SCALE = 0.01  # Fig. 12: "penalized relatively more (100 times)"
+
+
+def stack(trees):
+    return jax.tree.map(lambda *a: jnp.stack(a), *trees)
+
+
+def three_leg_margin(log, start: float, end: float) -> float:
+    """Mean planned ZMP margin over ticks with three stance legs in [start, end)."""
+    t = np.asarray(log.tick_time)
+    flags = np.asarray(log.planned_flags)
+    margin = np.asarray(log.zmp_margin_plan)
+    sel = (t >= start) & (t < end) & (flags.sum(-1) == 3) & np.isfinite(margin)
+    return float(margin[sel].mean()) if sel.any() else float("nan")
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--force", type=float, default=200.0, help="lateral push (world y) [N]")
+    parser.add_argument("--extra-force", type=float, nargs="*", default=None,
+                        help="further push magnitudes run in the same batch [N] (without a "
+                             "value: 100)")
+    parser.add_argument("--start", type=float, default=2.0, help="[s]")
+    parser.add_argument("--duration", type=float, default=1.0, help="[s]")
+    parser.add_argument("--vx", type=float, default=0.1)
+    parser.add_argument("--seconds", type=float, default=5.0)
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("outputs"))
+    args = parser.parse_args(argv)
+    extra = [100.0] if args.extra_force == [] else list(args.extra_force or [])
+    forces = [args.force] + extra
+
+    m = model.load_model("flat")
+    ticks = int(round(args.seconds / 0.04))
+    run = rollout.make_rollout(m, rollout.SimConfig(ticks=ticks, log_every=1))
+    paper = rollout.default_controller(m, gait_lib.walk())
+    low = paper._replace(weights=paper.weights._replace(
+        force=paper.weights.force.at[:, 2::3].multiply(R_Z_SCALE)))
+    cases = [(name, ctrl, f) for f in forces for name, ctrl in (("paper", paper),
+                                                              ("rz_over_100", low))]
+    trials = [rollout.make_trial(((0.0, 0.0, 0.0), (args.vx, 0.0, 0.0)), command_times=(0.0, 0.2),
+                                 push_force=(0.0, f, 0.0), push_start=args.start,
+                                 push_duration=args.duration) for _, _, f in cases]
+    program = jax.jit(jax.vmap(run))
+    batch_t, batch_c = stack(trials), stack([c for _, c, _ in cases])
+    start = time.perf_counter()
+    compiled = program.lower(batch_t, batch_c).compile()
+    compile_s = time.perf_counter() - start
+    start = time.perf_counter()
+    logs = jax.block_until_ready(compiled(batch_t, batch_c))
+    wall_s = time.perf_counter() - start
+
+    results = {}
+    per_case = []
+    for i, (name, _, f) in enumerate(cases):
+        log = jax.tree.map(lambda a: a[i], logs)
+        s = rollout.summarize(log, settle_time=args.start + args.duration)
+        end = s["fall_time_s"] if s["fell"] else args.start + args.duration
+        key = f"{name}_{f:+.0f}N"
+        results[key] = {
+            "fell": s["fell"], "fall_time_s": s["fall_time_s"],
+            "mean_three_leg_zmp_margin_plan_m": three_leg_margin(log, 0.5, end),
+            "mean_three_leg_zmp_margin_plan_before_push_m": three_leg_margin(log, 0.5, args.start),
+            "min_zmp_margin_plan_before_fall_m": float(np.nanmin(np.where(
+                np.asarray(log.tick_time) < end, np.asarray(log.zmp_margin_plan), np.nan))),
+            "max_abs_roll": s["max_abs_roll"], "rti_failures": s["rti_failures"],
+            "lateral_drift_m": float(log.state[-1, 1] - log.state[0, 1]),
+        }
+        per_case.append((key, name, f, log))
+    main_paper = results[f"paper_{args.force:+.0f}N"]
+    main_low = results[f"rz_over_100_{args.force:+.0f}N"]
+    checks = {
+        "paper_weights_keep_walking": not main_paper["fell"],
+        "rz_over_100_has_smaller_margin": bool(
+            main_low["mean_three_leg_zmp_margin_plan_m"]
+            < main_paper["mean_three_leg_zmp_margin_plan_m"]),
+    }
+    for f in extra:
+        checks[f"paper_weights_keep_walking_{f:+.0f}N"] = not results[f"paper_{f:+.0f}N"]["fell"]
+    result = {
+        "scenario": {"force_N": forces, "start_s": args.start, "duration_s": args.duration,
+                     "vx": args.vx, "seconds": args.seconds, "gait": "walk (crawl), T_c = 2 s",
+                     "rz_scale": R_Z_SCALE},
+        "checks": checks, "all_passed": bool(all(checks.values())), "cases": results,
+        "timing": {"compile_s": compile_s, "run_s": wall_s, "trials": len(cases),
+                   "robot_s_per_wall_s": len(cases) * args.seconds / wall_s,
+                   "device": str(jax.devices()[0])},
+    }
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    fig, axes = plt.subplots(len(forces), 2, figsize=(13, 3.6 * len(forces)), squeeze=False)
+    for row, f in enumerate(forces):
+        ax_m, ax_r = axes[row]
+        for key, name, ff, log in per_case:
+            if ff != f:
+                continue
+            colour = "tab:red" if name == "paper" else "tab:blue"
+            label = "Table 2 weights" if name == "paper" else "R_z / 100"
+            ax_m.plot(np.asarray(log.tick_time), 100 * np.asarray(log.zmp_margin_plan),
+                      c=colour, lw=0.9, label=f"{label} (fell: {results[key]['fell']})")
+            ax_r.plot(np.asarray(log.time), np.degrees(np.asarray(log.state[:, 6])), c=colour,
+                      lw=0.9, label=f"{label} roll")
+            ax_r.plot(np.asarray(log.time), 100 * np.asarray(log.state[:, 1]), c=colour, lw=0.6,
+                      ls="--", label=f"{label} CoM y [cm]")
+        for ax in (ax_m, ax_r):
+            ax.axvspan(args.start, args.start + args.duration, color="0.9")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7, loc="lower left")
+        ax_m.set_ylim(-5, 30)
+        ax_m.set_ylabel(f"ZMP margin (9) of u_0 [cm], push {f:+.0f} N")
+        ax_r.set_ylim(-40, 40)
+        ax_r.set_ylabel("roll [deg] / CoM y [cm]")
+    axes[-1, 0].set_xlabel("time [s]")
+    axes[-1, 1].set_xlabel("time [s]")
+    fig.suptitle(f"Lateral push (grey) while crawling at {args.vx} m/s: checks {checks}",
+                 fontsize=9)
+    fig.tight_layout()
+    png = args.out / "push_zmp_margin.png"
+    fig.savefig(png, dpi=100)
+    (args.out / "push.json").write_text(json.dumps(result, indent=2))
+    print(json.dumps(result, indent=2))
+    print(f"wrote {png}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
