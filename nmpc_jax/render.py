@@ -63,6 +63,7 @@ SWING_RGBA = (1.0, 0.5, 0.0, 1.0)
 COM_RGBA = (0.15, 0.35, 0.95, 1.0)
 PLANNED_COM_RGBA = (0.9, 0.1, 0.1, 1.0)
 GRID_RGBA = (0.25, 0.25, 0.25, 1.0)
+RENDER_EXTENT = 2.0  # [m] scale of the rendered scene (shadow region, clip planes)
 
 
 class RenderingUnavailable(RuntimeError):
@@ -310,6 +311,7 @@ def _add_segment(scene: mujoco.MjvScene, start, end, radius, rgba) -> None:
         return
     geom = _add_geom(scene, mujoco.mjtGeom.mjGEOM_CAPSULE, (radius, 0, 0), start, rgba)
     if geom is not None:
+        geom.emission = 0.5  # thin lines keep their colour whatever the lighting
         mujoco.mjv_connector(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, radius,
                              np.asarray(start, float), np.asarray(end, float))
 
@@ -350,6 +352,14 @@ def decorate(scene: mujoco.MjvScene, frames: Frames, index: int, foot_centres=No
             _add_segment(scene, foot_centres[leg], target, 0.5 * trail_radius, rgba)
 
 
+def _follow_with_lights(scene: mujoco.MjvScene, position) -> None:
+    """Centre the directional lights over the robot: their shadow maps cover a region around
+    the light's position (about the model's extent), outside which shadows break up."""
+    for light in scene.lights[:scene.nlight]:
+        if light.type == mujoco.mjtLightType.mjLIGHT_DIRECTIONAL and not light.headlight:
+            light.pos[0:2] = position[0:2]
+
+
 def render_frames(mj_model: mujoco.MjModel, frames: Frames, *, width: int = 640,
                   height: int = 360, camera: Camera = Camera(), decorations: bool = True,
                   grid: float | None = 0.5, label: bool = True, backend: str | None = None,
@@ -366,6 +376,9 @@ def render_frames(mj_model: mujoco.MjModel, frames: Frames, *, width: int = 640,
     m = copy.deepcopy(mj_model)
     m.vis.global_.offwidth = max(int(m.vis.global_.offwidth), width)
     m.vis.global_.offheight = max(int(m.vis.global_.offheight), height)
+    # The shadow maps and clip planes scale with the model's extent, which parked terrain boxes
+    # (model.box_scene) inflate to ~11 m: blurred, broken shadows.  Use the robot's scale.
+    m.stat.extent = RENDER_EXTENT
     data = mujoco.MjData(m)
     indices = model_indices(m)
     trunk = indices.trunk_body
@@ -389,6 +402,7 @@ def render_frames(mj_model: mujoco.MjModel, frames: Frames, *, width: int = 640,
                 cam.lookat[:] = (data.xpos[trunk, 0], data.xpos[trunk, 1], camera.lookat_height)
                 mujoco.mjv_updateScene(m, data, option, None, cam, mujoco.mjtCatBit.mjCAT_ALL,
                                        scene)
+                _follow_with_lights(scene, data.xpos[trunk])
                 if grid:
                     _add_grid(scene, data.xpos[trunk, 0:2], grid, 4.0)
                 if decorations:
@@ -421,8 +435,11 @@ def write_video(path, images, fps: float = 25.0) -> pathlib.Path:
         from PIL import Image
 
         pictures = [Image.fromarray(image) for image in images]
-        # One shared adaptive palette keeps the file small and the colours steady.
-        palette = pictures[0].quantize(colors=128, method=Image.Quantize.MEDIANCUT)
+        # One adaptive palette, from frames spread over the video (decorations appear late),
+        # keeps the file small and the colours steady.
+        sample = images[np.linspace(0, len(images) - 1, min(len(images), 8)).astype(int)]
+        palette = Image.fromarray(np.concatenate(list(sample), axis=0)).quantize(
+            colors=160, method=Image.Quantize.MEDIANCUT)
         pictures = [p.quantize(palette=palette, dither=Image.Dither.NONE) for p in pictures]
         pictures[0].save(path, save_all=True, append_images=pictures[1:],
                          duration=int(round(1000.0 / fps)), loop=0, optimize=True)
