@@ -377,3 +377,32 @@ def test_rotation_vector_derivative_at_identity():
     e = jnp.asarray([0.1, -0.2, 0.3])
     fd = np.stack([(f(e + EPS * d) - f(e - EPS * d)) / (2 * EPS) for d in np.eye(3)], axis=1)
     np.testing.assert_allclose(jax.jacfwd(f)(e), fd, rtol=1e-8, atol=1e-9)
+
+
+def _closed_loop_script():
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "sims" / "closed_loop_gradient.py"
+    spec = importlib.util.spec_from_file_location("closed_loop_gradient", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["forward", "reverse"])
+def test_closed_loop_gradient_matches_central_differences(tmp_path, mode):
+    """MJX closed loop (0.12 s of the crawl: LF lifts off, three stance contacts): d loss /
+    d log(Q_v, R) by forward mode (MJX's 4-iteration solver) or reverse mode (1 iteration, no
+    warm start) against central differences whose two runs share every discrete event.  Each
+    mode compiles for several minutes on the 2-core CPU."""
+    result = _closed_loop_script().main(
+        ["--seconds", "0.12", "--mode", mode, "--groups", "Q_v", "R", "--eps", "1e-5",
+         "--out", str(tmp_path)])
+    assert not result["fell"] and result["rti_failures"] == 0 and result["wbc_qp_failures"] == 0
+    assert result["contact_changes"] >= 1
+    for check in result["checks"]:
+        assert check["events_identical"], check
+        assert check["rel_error"] <= 1e-6, check
+    assert np.all(np.abs(result["gradient"]) > 0)

@@ -29,8 +29,9 @@ Round-off.  On active rows Sigma ~ lambda^2 / mu reaches 1e12-1e18 at float64 to
 condensed solve alone is then accurate only to about eps * max Sigma (5e-5 relative measured at
 tolerance 1e-12).  Each solve is therefore refined against the unreduced K, whose entries stay of
 order one (y <- y + K~^-1 (b - K y), ``refinement_steps`` = 4 extra sweeps with the same
-factorisation): relative errors 5e-5, 2e-5, 2e-9, 1e-10 after 0, 1, 3, 4 steps on a test QP
-with Sigma up to 4e18, i.e. the finite-difference noise floor.
+factorisation).  Measured on random QPs (tests/test_implicit.py), relative error against
+central differences: 5e-5 unrefined at max Sigma 2e12; at max Sigma 4e18, 5e-5, 7e-9, 1.5e-10
+after 1, 3, 4 steps, the last being the finite-difference noise floor.
 
 Why mu fixed and not the active-set limit.  As mu -> 0 with strict complementarity, Sigma_i -> inf
 on active rows (ds_i -> 0: the row stays active) and -> 0 on inactive ones (dlambda_i -> 0), so
