@@ -24,6 +24,10 @@ iterative solver); ``reverse``: jax.value_and_grad, which needs a custom_vjp for
 gradient is that of the simulated trajectories, contact switches included (it sees nothing of
 a contact that would have happened at a slightly different theta).
 
+Resumable: a checkpoint after every Adam step (theta, Adam state, learning curve); rerunning
+the same command continues (a larger --steps extends the run), and the held-out sweeps resume
+like any sweep.
+
     nmpc-tune configs/tune_push.toml --out outputs/tune
 """
 
@@ -309,13 +313,16 @@ def value_and_gradient(loss: Callable, num_parameters: int, mode: str = "forward
 
 
 def train(step_fn: Callable, data, options: TuneOptions, *, progress: bool = True,
-          on_step: Callable[[dict], None] | None = None) -> dict:
+          checkpoint=None, checkpoint_key: str = "") -> dict:
     """Adam on theta from 0 (the paper's weights), projected onto the bounds after every step;
     ``step_fn(theta, data) -> (loss, gradient)`` (``training_problem``).
 
-    Returns {"theta": final, "best_theta": lowest training loss seen, "history": one record
-    per evaluated theta (step, loss, grad_norm, theta, wall_s, finite)}.  A non-finite loss or
-    gradient stops the loop (recorded); the best theta is then the last finite one.
+    Returns {"theta": the next iterate, "best_theta": lowest training loss seen, "best_loss", "history":
+    one record per evaluated theta (step, loss, grad_norm, theta, gradient, wall_s, finite),
+    "stopped"}.  A non-finite loss or gradient stops the loop (recorded); the best theta is then
+    the last finite one.  ``checkpoint``: a JSON file written after every step (theta, Adam
+    state, history); a run with the same ``checkpoint_key`` continues from it (more ``steps``
+    extend it), another key raises ValueError.
     """
     import optax
 
@@ -325,15 +332,29 @@ def train(step_fn: Callable, data, options: TuneOptions, *, progress: bool = Tru
     state = opt.init(theta)
     history = []
     best = (math.inf, theta)
-    for step in range(options.steps + 1):
+    first = 0
+    path = None if checkpoint is None else pathlib.Path(checkpoint)
+    if path is not None and path.exists():
+        saved = json.loads(path.read_text())
+        if saved.get("key") != checkpoint_key:
+            raise ValueError(f"{path} is the checkpoint of another tuning run (config, options "
+                             f"or objective differ); use a new output directory.")
+        theta = jnp.asarray(saved["theta"])
+        state = jax.tree.unflatten(jax.tree.structure(state),
+                                   [jnp.asarray(v) for v in saved["opt_state"]])
+        history = saved["history"]
+        best = (saved["best_loss"], jnp.asarray(saved["best_theta"]))
+        first = saved["next_step"] if history[-1]["finite"] else options.steps + 1
+    for step in range(first, options.steps + 1):
         t0 = time.perf_counter()
         try:
             value, grad = jax.block_until_ready(step_fn(theta, data))
         except Exception as e:  # a JAX transformation error names the cause
             if options.gradient == "reverse" and "while_loop" in str(e):
                 raise ValueError(
-                    "reverse-mode gradients through the RTI need its custom_vjp (implicit "
-                    "differentiation of the QP); use gradient = 'forward'.") from e
+                    "reverse-mode differentiation met a while_loop without a custom_vjp (MJX's "
+                    "constraint solver with more than one iteration; the RTI and WBC QPs have "
+                    "implicit VJPs); use gradient = 'forward'.") from e
             raise
         value = float(value)
         grad = np.asarray(grad, float)
@@ -342,17 +363,25 @@ def train(step_fn: Callable, data, options: TuneOptions, *, progress: bool = Tru
                   "theta": np.asarray(theta, float).tolist(), "gradient": grad.tolist(),
                   "wall_s": time.perf_counter() - t0, "finite": finite}
         history.append(record)
-        if on_step is not None:
-            on_step(record)
         if progress:
             print(f"tune step {step:3d}  loss {value:.6g}  |grad| {record['grad_norm']:.3g}  "
                   f"{record['wall_s']:.1f}s", file=sys.stderr, flush=True)
         if finite and value < best[0]:
             best = (value, theta)
-        if not finite or step == options.steps:
+        if finite:
+            updates, state = opt.update(jnp.asarray(grad), state, theta)
+            theta = project(optax.apply_updates(theta, updates), options.log_bound)
+        if path is not None:
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(json.dumps({
+                "key": checkpoint_key, "next_step": step + 1,
+                "theta": np.asarray(theta, float).tolist(),
+                "opt_state": [np.asarray(v).tolist() for v in jax.tree.leaves(state)],
+                "history": history, "best_loss": best[0],
+                "best_theta": np.asarray(best[1], float).tolist()}))
+            os.replace(tmp, path)
+        if not finite:
             break
-        updates, state = opt.update(jnp.asarray(grad), state, theta)
-        theta = project(optax.apply_updates(theta, updates), options.log_bound)
     last = history[-1]
     stopped = None if last["finite"] else (
         f"non-finite loss or gradient at step {last['step']} (loss {last['loss']}); the weights "
@@ -456,14 +485,23 @@ def options_from_config(config, **overrides) -> tuple[TuneOptions, object]:
 def run(config, out_dir, options: TuneOptions, objective=None, *, evaluate_held_out=True,
         progress=True) -> dict:
     """Train, write tuned_weights.json and the learning curve, evaluate; returns a report
-    (also written as tune_report.json)."""
+    (also written as tune_report.json).  Resumable: training continues from
+    ``out_dir/checkpoint.json`` and the held-out sweeps from their manifests."""
     from nmpc_jax.sweep import runner
 
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    from nmpc_jax.sweep.config import config_hash
+    from nmpc_jax.sweep.outcomes import Objective
+
     step_fn, data = training_problem(config, options, objective)
+    fields = {k: v for k, v in dataclasses.asdict(options).items()
+              if k not in ("steps", "eval_trials", "eval_seed")}
+    key = json.dumps([config_hash(config), fields, dataclasses.asdict(
+        Objective() if objective is None else objective)], sort_keys=True, default=list)
     t0 = time.perf_counter()
-    result = train(step_fn, data, options, progress=progress)
+    result = train(step_fn, data, options, progress=progress, checkpoint=out / "checkpoint.json",
+                   checkpoint_key=key)
     train_s = time.perf_counter() - t0
     write_learning_curve(result["history"], options.parameters, out)
     base = runner.base_controller(config.replace(sim={"weights": None})).weights

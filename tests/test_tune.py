@@ -144,6 +144,22 @@ def test_adam_steps_stay_in_bounds(problem):
     assert result["best_loss"] == min(r["loss"] for r in history)
 
 
+def test_interrupted_training_resumes_from_its_checkpoint(problem, tmp_path):
+    cfg, options, _, step_fn, data = problem
+    path = tmp_path / "checkpoint.json"
+    short = tune.TuneOptions(**{**options.__dict__, "steps": 1})
+    longer = tune.TuneOptions(**{**options.__dict__, "steps": 3})
+    tune.train(step_fn, data, short, progress=False, checkpoint=path, checkpoint_key="k")
+    resumed = tune.train(step_fn, data, longer, progress=False, checkpoint=path,
+                         checkpoint_key="k")
+    fresh = tune.train(step_fn, data, longer, progress=False)
+    assert [r["step"] for r in resumed["history"]] == [0, 1, 2, 3]
+    for a, b in zip(resumed["history"], fresh["history"]):
+        assert a["theta"] == b["theta"] and a["loss"] == b["loss"]
+    with pytest.raises(ValueError, match="another tuning run"):
+        tune.train(step_fn, data, longer, progress=False, checkpoint=path, checkpoint_key="x")
+
+
 def test_run_writes_weights_curve_and_held_out_comparison(problem, tmp_path):
     cfg, options, objective, _, _ = problem
     report = tune.run(cfg, tmp_path, options, objective, progress=False)
