@@ -38,12 +38,13 @@ class RTIOptions:
                        (raised to the float32 floor, see IPMOptions) is what a single QP per tick
                        needs: in the SRBD closed loop it gives the same plans to 1e-5 as 1e-10
                        with 2.5-3 instead of 4.5 IPM iterations.  ``solve_sqp`` solves its QPs to
-                       the dtype's default tolerance (or this one, if tighter).
+                       the dtype's default tolerance (or this one, if tighter).  The QP (21)
+                       constrains the forces only, hence ``state_constraints=False``.
     """
 
     integrator: Integrator = Integrator.IMPLICIT_MIDPOINT
     newton_iterations: int = 4
-    qp: IPMOptions = IPMOptions(max_iterations=25, tolerance=1e-6)
+    qp: IPMOptions = IPMOptions(max_iterations=25, tolerance=1e-6, state_constraints=False)
 
     def __post_init__(self):
         object.__setattr__(self, "integrator", Integrator(self.integrator))

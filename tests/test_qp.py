@@ -219,3 +219,28 @@ def test_unconstrained_qp_and_riccati_match_dense_kkt():
     assert _rel(sol.iterate.pi, pi) <= 1e-9
     rx, ru, rpi, _ = riccati.solve_lq(qp.Q, qp.S, qp.R, qp.q, qp.r, qp.A, qp.B, qp.b, qp.x0)
     assert _rel(rx, xs) <= 1e-10 and _rel(ru, us) <= 1e-10 and _rel(rpi, pi) <= 1e-9
+
+
+INPUT_ONLY = IPMOptions(max_iterations=100, state_constraints=False)
+
+
+@pytest.mark.parametrize("size", SIZES[2:], ids=SIZE_IDS[2:])
+def test_input_only_newton_matrix(size):
+    """``state_constraints=False`` forms the barrier term on the input block only: on a QP whose
+    rows act on the inputs alone (C = 0) it is the same method (same iterates to round-off); with
+    C != 0 its Newton steps are inexact but residuals are exact, so a SUCCESS is still a solution
+    of the QP (checked against the dense reference) and never a wrong answer."""
+    qp, _ = _case(size, True)
+    input_only = _modified(qp, C=np.zeros(qp.C.shape))
+    ref = cq.solve_qp_dense(input_only)
+    full, fast = _solve(input_only, options=OPTIONS), _solve(input_only, options=INPUT_ONLY)
+    assert int(full.status) == int(fast.status) == Status.SUCCESS
+    assert int(full.stats.iterations) == int(fast.stats.iterations)
+    assert _rel(fast.iterate.u, full.iterate.u) <= 1e-12
+    assert _rel(fast.iterate.u, ref[1]) <= 1e-8
+    sol = _solve(qp, options=INPUT_ONLY)
+    xs, us = cq.solve_qp_dense(qp)[:2]
+    if int(sol.status) == Status.SUCCESS:
+        assert _rel(sol.iterate.x, xs) <= 1e-7 and _rel(sol.iterate.u, us) <= 1e-7
+    else:
+        assert int(sol.status) == Status.MAX_ITERATIONS

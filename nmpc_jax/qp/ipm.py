@@ -46,6 +46,13 @@ class IPMOptions:
     infeasibility_threshold: multipliers (or slacks) beyond this times the problem scale are
                             taken as the certificate of primal (dual) infeasibility.
     unroll:                 unroll factor of the Riccati scans (speed vs compile time).
+    state_constraints:      False when the rows do not involve the states (C = 0, as in the RTI's
+                            QP (21), whose constraints act on the forces only): the barrier term
+                            G^T Sigma G of the Newton matrix is then formed on the input block
+                            only (D^T Sigma D, a quarter of the products).  Residuals and the
+                            convergence test always use the full C, so a nonzero C under False
+                            only makes the Newton steps inexact (slower convergence, never a
+                            wrong SUCCESS).
     """
 
     max_iterations: int = 30
@@ -54,6 +61,7 @@ class IPMOptions:
     warm_start_floor: float = 1e-4
     infeasibility_threshold: float = 1e10
     unroll: int = 1
+    state_constraints: bool = True
 
     def __post_init__(self):
         if self.max_iterations < 1:
@@ -231,6 +239,7 @@ def _solve_qp(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) -> Q
     nc_total = qp.d.size
     mu_scale = jnp.maximum(primal_scale, dual_scale)
     st = _stack(qp)
+    nx = qp.x0.shape[0]
 
     data_ok = _all_finite(qp) & (
         _all_finite(warm_start) if warm_start is not None else jnp.asarray(True)
@@ -284,7 +293,11 @@ def _solve_qp(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) -> Q
     def body(carry):
         it, k, status, stats, res = carry
         sigma_barrier = it.lam / it.s
-        h_tilde = st.H + jnp.einsum("kci,kc,kcj->kij", st.G, sigma_barrier, st.G)
+        if options.state_constraints:
+            h_tilde = st.H + jnp.einsum("kci,kcj->kij", st.G * sigma_barrier[..., None], st.G)
+        else:
+            barrier_uu = jnp.einsum("kci,kcj->kij", qp.D * sigma_barrier[..., None], qp.D)
+            h_tilde = st.H.at[:, nx:, nx:].add(barrier_uu)
         mu = jnp.sum(it.s * it.lam) / max(nc_total, 1)
 
         # Predictor (affine scaling, target s lam = 0); the factorisation is fused with its
