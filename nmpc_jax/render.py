@@ -459,10 +459,16 @@ def write_video(path, images, fps: float = 25.0) -> pathlib.Path:
     return path
 
 
-def render_log(mj_model: mujoco.MjModel, log, path=None, *, fps: float = 25.0,
+def render_log(mj_model: mujoco.MjModel, log, path=None, *, trial=None, fps: float = 25.0,
                speed: float = 1.0, **options) -> np.ndarray:
     """Render one trial's ``SimLog`` (``frames_from_log`` + ``render_frames``) and write it to
-    ``path`` (.gif / .mp4) if given.  ``options`` go to ``render_frames``.  Returns the images."""
+    ``path`` (.gif / .mp4) if given.  ``trial``: the log's ``sim.Trial``, whose terrain boxes
+    (and friction, mass) are put into the scene (``sim.mujoco_c.plant_model``); without it
+    ``mj_model`` is drawn as it is.  ``options`` go to ``render_frames``.  Returns the images."""
+    if trial is not None:
+        from nmpc_jax.sim.mujoco_c import plant_model
+
+        mj_model = plant_model(mj_model, trial)
     images = render_frames(mj_model, frames_from_log(mj_model, log, fps, speed), **options)
     if path is not None:
         write_video(path, images, fps)

@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 
 from nmpc_jax import model, render, terrain  # noqa: E402
 from nmpc_jax.reference import gait as gait_lib  # noqa: E402
-from nmpc_jax.sim import mujoco_c, rollout  # noqa: E402
+from nmpc_jax.sim import rollout  # noqa: E402
 
 HIND_FEET_BEHIND_COM = 0.37  # [m] at the standing pose
 
@@ -83,9 +83,8 @@ def main(argv=None) -> dict:
     run_s = time.perf_counter() - start
 
     start = time.perf_counter()
-    plant = mujoco_c.plant_model(m, trial)
     height_px = args.height_px or args.width * 9 // 16
-    images = render.render_log(plant, log, args.out, fps=args.fps, speed=args.speed,
+    images = render.render_log(m, log, args.out, trial=trial, fps=args.fps, speed=args.speed,
                                width=args.width, height=height_px)
     render_s = time.perf_counter() - start
 

@@ -197,3 +197,26 @@ def test_write_gif_and_mp4(rendered, tmp_path):
     frames = imageio.mimread(mp4)
     assert len(frames) == 3 and frames[0].shape == (120, 160, 3)
     assert np.abs(frames[0].astype(float) - images[0]).mean() < 8  # lossy, but the same picture
+
+
+def test_render_log_puts_the_trials_terrain_boxes_into_the_scene(pd_log, backend, tmp_path):
+    from nmpc_jax import terrain
+    from nmpc_jax.model import box_scene
+    from nmpc_jax.sim.rollout import make_trial
+
+    log = pd_log[0]
+    log = log._replace(**{k: getattr(log, k)[:1] for k in ("time", "qpos_base", "foot_positions",
+                                                            "state", "planned_state")})
+    scene = box_scene(1)
+    pallet = terrain.pallet_boxes(lengths=[1.0], heights=[0.15], gaps=[], start=0.5, width=1.6)
+    options = dict(width=160, height=120, grid=None, label=False, decorations=False)
+    bare = render.render_log(scene, log, **options)  # the box stays parked below the floor
+    images = render.render_log(scene, log, tmp_path / "pallet.gif", trial=make_trial(
+        boxes=pallet), **options)
+    assert (tmp_path / "pallet.gif").stat().st_size > 0
+
+    def brown(image):  # the box colour of model.add_boxes, (0.6, 0.45, 0.3), lit
+        r, g, b = (image[..., k].astype(int) for k in range(3))
+        return np.mean((r > g + 15) & (g > b + 15))
+
+    assert brown(bare[0]) < 0.001 and brown(images[0]) > 0.02
