@@ -42,6 +42,7 @@ import sys
 import textwrap
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -57,6 +58,9 @@ REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
 # Where scripts/setup_osmesa.sh extracts Debian's libosmesa6 (and any missing dependencies).
 DEFAULT_OSMESA_DIR = REPO_ROOT / ".cache" / "osmesa"
 OSMESA_LIB_SUBDIR = pathlib.Path("usr") / "lib" / "x86_64-linux-gnu"
+# The ``--video`` flag of the sims/ scripts.
+VIDEO_HELP = ("also render (the first trial of) the run to this .gif / .mp4 at twice real time "
+              "(nmpc_jax.render; needs EGL or OSMesa)")
 
 STANCE_RGBA = (0.1, 0.8, 0.2, 1.0)
 SWING_RGBA = (1.0, 0.5, 0.0, 1.0)
@@ -475,6 +479,14 @@ def render_log(mj_model: mujoco.MjModel, log, path=None, *, trial=None, fps: flo
     return images
 
 
+def render_batch_trial(mj_model: mujoco.MjModel, logs, trials, path=None, *, index: int = 0,
+                       **options) -> np.ndarray:
+    """``render_log`` of trial ``index`` of a vmapped run: ``logs`` (``SimLog``) and ``trials``
+    (``sim.Trial``) with a leading batch axis."""
+    pick = lambda tree: jax.tree.map(lambda a: np.asarray(a)[index], tree)  # noqa: E731
+    return render_log(mj_model, pick(logs), path, trial=pick(trials), **options)
+
+
 __all__ = [
     "BACKENDS",
     "Camera",
@@ -486,6 +498,7 @@ __all__ = [
     "osmesa_library_dir",
     "probe_backend",
     "qpos_from_feet",
+    "render_batch_trial",
     "render_frames",
     "render_log",
     "select_backend",

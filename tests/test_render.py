@@ -220,3 +220,22 @@ def test_render_log_puts_the_trials_terrain_boxes_into_the_scene(pd_log, backend
         return np.mean((r > g + 15) & (g > b + 15))
 
     assert brown(bare[0]) < 0.001 and brown(images[0]) > 0.02
+
+
+def test_render_batch_trial_picks_one_trial_of_a_vmapped_run(hyq, pd_log, backend):
+    import jax
+
+    from nmpc_jax.sim.rollout import make_trial
+
+    log = pd_log[0]
+    log = jax.tree.map(lambda a: a[:20], log)._replace(tick_time=log.tick_time[:2],
+                                                       planned_feet=log.planned_feet[:2],
+                                                       planned_flags=log.planned_flags[:2])
+    moved = log._replace(qpos_base=log.qpos_base + np.r_[0.3, 0, 0, 0, 0, 0, 0],
+                         foot_positions=log.foot_positions + [0.3, 0, 0])
+    logs = jax.tree.map(lambda *a: np.stack(a), log, moved)
+    trials = jax.tree.map(lambda *a: np.stack(a), make_trial(), make_trial(friction=0.8))
+    options = dict(width=96, height=64, label=False, fps=25.0)
+    picked = render.render_batch_trial(hyq, logs, trials, index=1, **options)
+    np.testing.assert_array_equal(picked, render.render_log(hyq, moved, **options))
+    assert not np.array_equal(picked, render.render_log(hyq, log, **options))
