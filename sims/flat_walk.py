@@ -31,7 +31,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from nmpc_jax import model  # noqa: E402
+from nmpc_jax import model, render  # noqa: E402
 from nmpc_jax.reference import gait as gait_lib  # noqa: E402
 from nmpc_jax.robot import LEG_NAMES  # noqa: E402
 from nmpc_jax.sim import rollout  # noqa: E402
@@ -56,6 +56,7 @@ def main(argv=None) -> dict:
                         help="factor on R_z of Table 2 (Fig. 12 lowers it 100x)")
     parser.add_argument("--tag", default="", help="suffix of the output file names")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("outputs"))
+    parser.add_argument("--video", type=pathlib.Path, default=None, help=render.VIDEO_HELP)
     args = parser.parse_args(argv)
     if args.seconds <= args.settle:
         parser.error("--seconds must exceed --settle")
@@ -77,6 +78,8 @@ def main(argv=None) -> dict:
     start = time.perf_counter()
     log = jax.block_until_ready(compiled(trial, controller))
     run_s = time.perf_counter() - start
+    if args.video:
+        render.render_log(m, log, args.video, trial=trial, speed=2.0)
 
     mu = float(controller.generator.friction_coefficient[0])
     s = rollout.summarize(log, friction_coefficient=mu, settle_time=args.settle)
