@@ -37,7 +37,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from nmpc_jax import model  # noqa: E402
+from nmpc_jax import model, render  # noqa: E402
 from nmpc_jax.reference import gait as gait_lib  # noqa: E402
 from nmpc_jax.robot import LEG_NAMES  # noqa: E402
 from nmpc_jax.sim import metrics, rollout  # noqa: E402
@@ -90,6 +90,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--w", type=float, default=0.15, help="turning rate [rad/s]")
     parser.add_argument("--segment", type=float, default=4.0, help="segment length [s]")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("outputs"))
+    parser.add_argument("--video", type=pathlib.Path, default=None, help=render.VIDEO_HELP)
     args = parser.parse_args(argv)
     if args.segment < 1.5:
         parser.error("--segment must be at least 1.5 s")
@@ -108,6 +109,8 @@ def main(argv=None) -> dict:
     start = time.perf_counter()
     log = jax.block_until_ready(compiled(trial, controller))
     run_s = time.perf_counter() - start
+    if args.video:
+        render.render_log(m, log, args.video, trial=trial, speed=2.0)
 
     s = rollout.summarize(log, settle_time=1.0)
     seg = segment_checks(log, segments, args.segment)

@@ -42,7 +42,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from nmpc_jax import model, terrain  # noqa: E402
+from nmpc_jax import model, render, terrain  # noqa: E402
 from nmpc_jax.reference import gait as gait_lib  # noqa: E402
 from nmpc_jax.robot import LEG_NAMES  # noqa: E402
 from nmpc_jax.sim import metrics, rollout  # noqa: E402
@@ -91,6 +91,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--mobility-off", action="store_true")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("outputs"))
+    parser.add_argument("--video", type=pathlib.Path, default=None, help=render.VIDEO_HELP)
     args = parser.parse_args(argv)
     if args.pallets < 1 or args.trials < 1 or min(args.speeds) <= 0:
         parser.error("--pallets and --trials must be positive, --speeds positive")
@@ -129,6 +130,8 @@ def main(argv=None) -> dict:
     start = time.perf_counter()
     logs = jax.block_until_ready(compiled(bt, bc))
     wall_s = time.perf_counter() - start
+    if args.video:
+        render.render_batch_trial(m, logs, bt, args.video, speed=2.0)
 
     results, per_case = {}, []
     for i, (name, v, boxes, mobility) in enumerate(cases):

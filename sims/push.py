@@ -34,7 +34,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from nmpc_jax import model  # noqa: E402
+from nmpc_jax import model, render  # noqa: E402
 from nmpc_jax.reference import gait as gait_lib  # noqa: E402
 from nmpc_jax.sim import rollout  # noqa: E402
 
@@ -65,6 +65,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--vx", type=float, default=0.1)
     parser.add_argument("--seconds", type=float, default=5.0)
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("outputs"))
+    parser.add_argument("--video", type=pathlib.Path, default=None, help=render.VIDEO_HELP)
     args = parser.parse_args(argv)
     extra = [100.0] if args.extra_force == [] else list(args.extra_force or [])
     forces = [args.force] + extra
@@ -88,6 +89,8 @@ def main(argv=None) -> dict:
     start = time.perf_counter()
     logs = jax.block_until_ready(compiled(batch_t, batch_c))
     wall_s = time.perf_counter() - start
+    if args.video:
+        render.render_batch_trial(m, logs, batch_t, args.video, speed=2.0)
 
     results = {}
     per_case = []
