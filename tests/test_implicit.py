@@ -267,6 +267,27 @@ def test_warm_start_has_zero_derivative():
         assert np.max(np.abs(a - b)) <= 1e-6 * max(1.0, float(np.max(np.abs(b))))
 
 
+@pytest.mark.slow
+def test_float32_gradient_matches_float64_at_the_same_tolerance():
+    """float32 (GPU) derivatives: round-off costs 5e-6 relative (float64 at the same tolerance
+    1e-5 as reference).  Against float64 at 1e-12 the difference is the interior-point smoothing
+    O(mu / lambda^2) of rows with small multipliers (up to 20 % on this QP, lambda ~ 1e-3)."""
+    qp = _qp(SIZE)
+    loose = IPMOptions(max_iterations=100, tolerance=1e-5)
+
+    def loss(q):
+        it = solve_qp(q, None, loose).iterate
+        return jnp.sum(jnp.sin(it.x)) + 0.5 * jnp.sum(it.u ** 2)
+
+    grad = jax.grad(loss)
+    ref = jax.jit(grad)(qp)
+    got = jax.jit(grad)(jax.tree.map(lambda a: a.astype(jnp.float32), qp))
+    for name, a, b in zip(OCPQP._fields, got, ref):
+        assert a.dtype == jnp.float32
+        err = float(jnp.max(jnp.abs(a.astype(jnp.float64) - b)) / jnp.max(jnp.abs(b)))
+        assert err <= 5e-5, (name, err)
+
+
 # ------------------------------------------------------------------------------------------
 # Dense QP (the WBC's (17))
 # ------------------------------------------------------------------------------------------
