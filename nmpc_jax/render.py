@@ -311,7 +311,8 @@ def _add_geom(scene: mujoco.MjvScene, kind, size, pos, rgba, mat=None) -> mujoco
 
 
 def _add_segment(scene: mujoco.MjvScene, start, end, radius, rgba) -> None:
-    if np.linalg.norm(np.asarray(end) - np.asarray(start)) < 1e-6:
+    length = np.linalg.norm(np.asarray(end) - np.asarray(start))
+    if not np.isfinite(length) or length < 1e-6:
         return
     geom = _add_geom(scene, mujoco.mjtGeom.mjGEOM_CAPSULE, (radius, 0, 0), start, rgba)
     if geom is not None:
@@ -350,6 +351,8 @@ def decorate(scene: mujoco.MjvScene, frames: Frames, index: int, foot_centres=No
     for leg in range(NUM_FEET):
         rgba = SWING_RGBA if swing[leg] > 0.5 else STANCE_RGBA
         target = frames.footholds[index, leg]
+        if not np.all(np.isfinite(target)):
+            continue
         _add_geom(scene, mujoco.mjtGeom.mjGEOM_CYLINDER, (disc_radius, 0.004, 0),
                   target + np.array([0.0, 0.0, 0.004]), rgba)
         if swing[leg] > 0.5 and foot_centres is not None:
@@ -377,6 +380,11 @@ def render_frames(mj_model: mujoco.MjModel, frames: Frames, *, width: int = 640,
         raise ValueError(f"frames.qpos must have shape (F, {mj_model.nq}), got {qpos.shape}.")
     if width < 16 or height < 16:
         raise ValueError(f"width and height must be at least 16 pixels, got {width}x{height}.")
+    # A non-finite state (a diverged trial) is drawn at the last finite pose, labelled so.
+    finite = np.all(np.isfinite(qpos), axis=1)
+    last = np.maximum.accumulate(np.where(finite, np.arange(len(qpos)), -1))
+    qpos = np.where((last >= 0)[:, None], qpos[np.maximum(last, 0)],
+                    standing_data(mj_model).qpos)
     m = copy.deepcopy(mj_model)
     m.vis.global_.offwidth = max(int(m.vis.global_.offwidth), width)
     m.vis.global_.offheight = max(int(m.vis.global_.offheight), height)
@@ -415,7 +423,9 @@ def render_frames(mj_model: mujoco.MjModel, frames: Frames, *, width: int = 640,
                 if label:
                     mujoco.mjr_overlay(mujoco.mjtFont.mjFONT_NORMAL,
                                        mujoco.mjtGridPos.mjGRID_TOPLEFT, viewport,
-                                       f"t = {float(frames.time[i]):5.2f} s", "", context)
+                                       f"t = {float(frames.time[i]):5.2f} s"
+                                       + ("" if finite[i] else "  (state not finite)"), "",
+                                       context)
                 mujoco.mjr_readPixels(images[i], None, viewport, context)
                 images[i] = images[i][::-1]
         finally:

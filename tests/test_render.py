@@ -239,3 +239,23 @@ def test_render_batch_trial_picks_one_trial_of_a_vmapped_run(hyq, pd_log, backen
     picked = render.render_batch_trial(hyq, logs, trials, index=1, **options)
     np.testing.assert_array_equal(picked, render.render_log(hyq, moved, **options))
     assert not np.array_equal(picked, render.render_log(hyq, log, **options))
+
+
+def test_non_finite_states_are_drawn_at_the_last_finite_pose(hyq, pd_log, backend):
+    log = pd_log[0]
+    frames = render.frames_from_log(hyq, log, fps=25.0)
+    frames = frames._replace(**{k: getattr(frames, k)[:3] for k in frames._fields})
+    broken = frames._replace(qpos=frames.qpos.copy(), com=frames.com.copy(),
+                             footholds=frames.footholds.copy())
+    broken.qpos[2, 0] = np.nan
+    broken.com[2] = np.nan
+    broken.footholds[2, 0] = np.inf
+    options = dict(width=96, height=64, label=False, grid=None)
+    images = render.render_frames(hyq, broken, **options)
+    held = render.render_frames(hyq, frames._replace(qpos=frames.qpos[[0, 1, 1]],
+                                                     com=frames.com[[0, 1, 1]]),
+                                decorations=False, **options)
+    # The robot stands where it was one frame before; the broken decorations are left out.
+    np.testing.assert_array_equal(
+        render.render_frames(hyq, broken, decorations=False, **options)[2], held[2])
+    assert images.shape == (3, 64, 96, 3)
