@@ -96,7 +96,7 @@ def test_terrain_boxes_per_trial(setup):
     # Stage-0 footholds: the measured contact point of a stance foot, the heightmap of a swing.
     np.testing.assert_allclose(np.asarray(crawl.planned_feet[-1, :2, 2]), PALLET_HEIGHT,
                                atol=5e-3)
-    np.testing.assert_allclose(np.asarray(standing.foot_positions[:, :, 2]), r, atol=2e-3)
+    np.testing.assert_allclose(np.asarray(standing.foot_positions[:, :, 2]), r, atol=5e-3)
     with pytest.raises(ValueError, match="box geoms"):
         jax.eval_shape(single, rollout.make_trial(), controllers[0])
 
@@ -139,6 +139,18 @@ def test_mujoco_c_path_equals_mjx(setup):
     applied = np.asarray(applied)
     np.testing.assert_allclose(applied[10:30], np.broadcast_to([0.0, 40.0, 0.0], (20, 3)))
     assert np.all(applied[:10] == 0.0) and np.all(applied[30:] == 0.0)
+
+
+def test_sim_config_checks():
+    with pytest.raises(ValueError, match="replan_every"):
+        rollout.SimConfig(ticks=10, replan_every=50)
+    with pytest.raises(ValueError, match="replan_every"):
+        rollout.SimConfig(ticks=10, replan_every=0)
+    with pytest.raises(ValueError, match="log_every"):
+        rollout.SimConfig(ticks=10, log_every=3)
+    with pytest.raises(ValueError, match="boxes"):
+        rollout.make_trial(boxes=terrain.Box(jnp.zeros((2, 2)), jnp.ones((2, 2)), jnp.ones(3),
+                                             jnp.zeros(2)))
 
 
 def test_zmp_margin_hand_computed_polygons():

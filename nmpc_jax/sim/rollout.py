@@ -60,6 +60,9 @@ class SimConfig:
     ik_desired_base:   IK of the joint targets with the planned trunk pose (True) or the
                        actual one (False; with the paper's T >> S the stance PD then does not
                        correct the trunk and HyQ sinks, see wbc.wbc_update)
+    replan_every:      ticks per re-planning (reference generator + RTI): 1 = 25 Hz (the
+                       paper); 31 = 0.8 Hz (section VIII-B2: between re-plannings the WBC
+                       follows the last plan open loop, its contact schedule included)
     rti:               RTIOptions
     wbc_qp:            options of the dense IPM of (17)
     """
@@ -71,11 +74,13 @@ class SimConfig:
     log_every: int = 1
     contact_threshold: float = 0.005
     ik_desired_base: bool = True
+    replan_every: int = 1
     rti: rti.RTIOptions = rti.RTIOptions()
     wbc_qp: wbc.DenseIPMOptions = wbc.DenseIPMOptions(max_iterations=20, tolerance=1e-8)
 
     def __post_init__(self):
-        for name in ("ticks", "horizon", "wbc_every", "wbc_per_tick", "log_every"):
+        for name in ("ticks", "horizon", "wbc_every", "wbc_per_tick", "log_every",
+                     "replan_every"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be a positive int, got {getattr(self, name)!r}.")
         if self.wbc_per_tick % self.log_every:
@@ -83,6 +88,9 @@ class SimConfig:
                 f"log_every ({self.log_every}) must divide wbc_per_tick ({self.wbc_per_tick}).")
         if self.contact_threshold < 0:
             raise ValueError("contact_threshold must be non-negative (m).")
+        if self.replan_every >= self.horizon:
+            raise ValueError(f"replan_every ({self.replan_every}) must be below the horizon "
+                             f"({self.horizon}): a plan must cover the ticks until the next.")
 
 
 class Trial(NamedTuple):
@@ -209,19 +217,22 @@ class _Feet(NamedTuple):
     anchored: Array  # 1 once a stance foot has been held where it touched down (4,)
 
 
+class _TickPlan(NamedTuple):
+    trajectory: Trajectory
+    stage: StageData
+    phase: Array  # gait counter at the planning tick (after re-synchronisation)
+    command: Array  # (v_x, v_y, omega_z) in force
+    age: Array  # ticks since the plan was made (int32; 0 with replan_every = 1)
+    status: Array  # RTI status of the plan
+
+
 class _Carry(NamedTuple):
     data: mjx.Data
     rti: rti.RTIState
     gait: gait_lib.GaitState
     feet: _Feet
     command: wbc.WBCCommand
-
-
-class _TickPlan(NamedTuple):
-    trajectory: Trajectory
-    stage: StageData
-    phase: Array  # gait counter at the tick (after re-synchronisation)
-    command: Array  # (v_x, v_y, omega_z) in force
+    plan: _TickPlan
 
 
 class _Loop(NamedTuple):
@@ -229,7 +240,7 @@ class _Loop(NamedTuple):
 
     model: mjx.Model  # the trial's plant
     carry0: _Carry
-    tick_plan: Callable  # (carry, k) -> (carry, _TickPlan, tick log)
+    tick_plan: Callable  # (carry, k) -> (carry, _TickPlan, tick log): re-plan or keep
     wbc_command: Callable  # (carry, j, k, _TickPlan) -> (WBCCommand, _Feet, log)
     torque: Callable  # (WBCCommand, qpos, qvel) -> tau (12,), the 1 kHz PD
     push: Callable  # t -> world force on the trunk (3,)
@@ -396,8 +407,10 @@ def _make_loop(mj_model: mujoco.MjModel, config: SimConfig,
             wrench=jnp.zeros(6, dtype), qp_status=jnp.int32(0), qp_iterations=jnp.int32(0))
         flags0 = jnp.ones(NUM_FEET, dtype)
         sites0 = d0.site_xpos[foot_sites]
+        plan0 = _TickPlan(rti0.trajectory, stage0, jnp.zeros((), dtype), jnp.zeros(3, dtype),
+                          jnp.int32(0), jnp.int32(0))
         carry0 = _Carry(d0, rti0, gait_lib.initial_state(0.0, dtype),
-                        _Feet(sites0, sites0, flags0, flags0), zero_cmd)
+                        _Feet(sites0, sites0, flags0, flags0), zero_cmd, plan0)
 
         def torque(command: wbc.WBCCommand, qpos: Array, qvel: Array) -> Array:
             q = leg_joints(qpos, indices)
@@ -416,14 +429,18 @@ def _make_loop(mj_model: mujoco.MjModel, config: SimConfig,
             the command for the next ``wbc_every`` physics steps, the new foot memory, logs."""
             stage, phase = plan.stage, plan.phase
             t0 = tick_index * tick_dt + j * wbc_dt
-            tau_plan = j * wbc_dt
+            tau_plan = plan.age * tick_dt + j * wbc_dt
+            now = plan.age  # stage of the plan containing t0 (stage dt = tick period)
             d = carry.data
             sample = wbc.sample_plan(plan.trajectory.xs, plan.trajectory.us, model_data.dt,
                                      tau_plan)
             phase_now = jnp.mod(phase + tau_plan / gait.cycle_time, 1.0)
             flags = gait_lib.contact_flags(phase_now, gait)
             sites = d.site_xpos[foot_sites]
-            planned = _first_swing_foothold(stage.contact_flags, stage.foot_positions,
+            # Stages before ``now`` are past; their swings are not the next ones.
+            past = (jnp.arange(n) < now)[:, None]
+            planned = _first_swing_foothold(jnp.where(past, 1.0, stage.contact_flags),
+                                            stage.foot_positions,
                                             carry.feet.touchdown - foot_radius * up)
             touchdown = jnp.where((flags < 0.5)[:, None], planned + foot_radius * up,
                                   carry.feet.touchdown)
@@ -448,7 +465,8 @@ def _make_loop(mj_model: mujoco.MjModel, config: SimConfig,
                 controller.wbc.swing_height)
             ik_base = wbc.desired_base(sample.state, srbd) if config.ik_desired_base else None
             cmd = wbc.wbc_update(controller.wbc, m, d, indices, srbd, sample, flags,
-                                 stage.contact_normals[0], wbc.FootTargets(positions, velocities),
+                                 stage.contact_normals[now],
+                                 wbc.FootTargets(positions, velocities),
                                  config.wbc_qp, ik_base=ik_base)
             x = estimate(d)
             log = dict(
@@ -461,7 +479,7 @@ def _make_loop(mj_model: mujoco.MjModel, config: SimConfig,
             )
             return cmd, _Feet(anchor, touchdown, flags, anchored), log
 
-        def tick_plan(carry: _Carry, k):
+        def replan(carry: _Carry, k):
             """Reference generator + RTI at tick k from the state of ``carry.data``."""
             t = k * tick_dt
             d = carry.data  # forwarded at the end of the last WBC update
@@ -485,8 +503,32 @@ def _make_loop(mj_model: mujoco.MjModel, config: SimConfig,
                 rti_status=result.status, qp_iterations=result.stats.iterations,
                 gait_phase=phase,
             )
-            nxt = carry._replace(rti=rti.shift(rti_state), gait=gait_next)
-            return nxt, _TickPlan(plan, stage, phase, command_now), tick_log
+            tick_plan = _TickPlan(plan, stage, phase, command_now, jnp.int32(0), result.status)
+            nxt = carry._replace(rti=rti.shift(rti_state), gait=gait_next, plan=tick_plan)
+            return nxt, tick_plan, tick_log
+
+        def keep(carry: _Carry, k):
+            """No re-planning at tick k: the last plan, one tick older; the gait counter
+            advances open loop and the RTI guess shifts with time."""
+            plan = carry.plan._replace(age=carry.plan.age + 1)
+            stage, a = plan.stage, plan.age
+            u = plan.trajectory.us[a]
+            tick_log = dict(
+                tick_time=k * tick_dt, planned_forces=u, planned_flags=stage.contact_flags[a],
+                planned_feet=stage.foot_positions[a],
+                zmp_margin_plan=metrics.zmp_margin(u, stage.foot_positions[a],
+                                                   stage.contact_flags[a]),
+                rti_status=plan.status, qp_iterations=jnp.zeros_like(plan.status),
+                gait_phase=jnp.mod(plan.phase + a * tick_dt / gait.cycle_time, 1.0),
+            )
+            nxt = carry._replace(rti=rti.shift(carry.rti), gait=generator.advance(carry.gait, gen),
+                                 plan=plan)
+            return nxt, plan, tick_log
+
+        def tick_plan(carry: _Carry, k):
+            if config.replan_every == 1:
+                return replan(carry, k)
+            return jax.lax.cond(k % config.replan_every == 0, replan, keep, carry, k)
 
         return _Loop(m, carry0, tick_plan, wbc_command, torque, push)
 

@@ -1,0 +1,51 @@
+"""Short versions of the sims/ scenario scripts (slow: each compiles its own MJX program)."""
+
+import importlib.util
+import pathlib
+
+import pytest
+
+SIMS = pathlib.Path(__file__).resolve().parents[1] / "sims"
+
+
+def _script(name):
+    spec = importlib.util.spec_from_file_location(f"sims_{name}", SIMS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.slow
+def test_pallet_climb_short(tmp_path):
+    # 8 s at 0.1 m/s: onto a 13-17 cm pallet; the trunk pitches nose up while climbing.
+    result = _script("pallet_crossing").main(
+        ["--pallets", "1", "--trials", "1", "--speeds", "0.1", "--seconds", "8",
+         "--out", str(tmp_path)])
+    trial = next(iter(result["trials"].values()))
+    assert not trial["fell"]
+    assert trial["pitch_range_deg"][0] < -5.0
+    assert result["checks"]["planned_touchdowns_off_edges"]
+    assert (tmp_path / "pallet_crossing.png").exists()
+
+
+@pytest.mark.slow
+def test_push_short(tmp_path):
+    # Fig. 12 at 100 N (pushed for 1 s from 1 s): both keep walking, R_z / 100 has the smaller
+    # ZMP margin.
+    result = _script("push").main(["--force", "100", "--start", "1.0", "--seconds", "2.5",
+                                   "--out", str(tmp_path)])
+    assert result["checks"] == {"paper_weights_keep_walking": True,
+                                "rz_over_100_has_smaller_margin": True}
+
+
+@pytest.mark.slow
+def test_omni_walk_short(tmp_path):
+    result = _script("omni_walk").main(["--segment", "1.5", "--out", str(tmp_path)])
+    assert result["checks"]["no_fall"] and result["checks"]["actual_follows_planned"]
+
+
+@pytest.mark.slow
+def test_replanning_short(tmp_path):
+    result = _script("replanning").main(["--seconds", "3", "--out", str(tmp_path)])
+    assert result["checks"]["walks_at_25Hz"]
+    assert result["rates"]["0.8Hz"]["replan_every_ticks"] == 31
