@@ -173,7 +173,7 @@ def test_trial_outcomes_match_rollout_summarize(fall_at):
     log = _random_log(rng, fall_at)
     trial = make_trial(friction=0.8)
     settle = 0.2
-    got = jax.jit(outcomes.trial_outcomes, static_argnames="objective")(log, trial, settle, 0.7)
+    got = outcomes.trial_outcomes(log, trial, settle, 0.7)
     want = sim_summarize(log, friction_coefficient=0.7, settle_time=settle)
     assert bool(got["survived"]) == (not want["fell"])
     if want["fell"]:
