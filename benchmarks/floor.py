@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import common
-from benchmarks.throughput import _batch_inputs
+from benchmarks.throughput import _batch_inputs, _is_resource_exhausted
 from nmpc_jax import rti
 from nmpc_jax.types import NC, NU, NX, OCPData
 
@@ -164,7 +164,7 @@ def run(config: FloorConfig, progress: bool = True) -> dict:
 
     note("device rates")
     bandwidth = measure_bandwidth(config.bandwidth_mib, dtype, config.repeats)
-    matmul = measure_matmul_rate(config.batch * config.N, dtype, config.repeats)
+    matmul = measure_matmul_rate(min(config.batch * config.N, 1 << 20), dtype, config.repeats)
     sequential = measure_sequential_step(config.N, dtype, config.repeats)
 
     note("work per robot-step (XLA cost analysis)")
@@ -178,18 +178,26 @@ def run(config: FloorConfig, progress: bool = True) -> dict:
                 "bytes_per_robot": prepare_minimal_bytes(config.N, itemsize)}
     iteration_work = qp_iteration_work(config.N, itemsize)
 
-    note(f"measured phases at B = {config.batch}")
-    ocp_b, state_b, x0_b = _batch_inputs(tick, config.batch, config.noise, config.seed)
     prep_b = jax.jit(jax.vmap(functools.partial(rti.prepare, options=options),
                               in_axes=(in_ocp, 0)))
     feed_b = jax.jit(jax.vmap(functools.partial(rti.feedback, options=options)))
     step_b = jax.jit(jax.vmap(functools.partial(rti.rti_step, options=options),
                               in_axes=(in_ocp, 0, 0)))
-    prepared = prep_b(ocp_b, state_b)
-    t_prep = _median_time(prep_b, ocp_b, state_b, repeats=config.repeats)
-    t_feed = _median_time(feed_b, prepared, x0_b, repeats=config.repeats)
-    t_step = _median_time(step_b, ocp_b, state_b, x0_b, repeats=config.repeats)
-    _, result = feed_b(prepared, x0_b)
+    batch = config.batch
+    while True:  # halve the batch until the three programs fit in memory
+        note(f"measured phases at B = {batch}")
+        try:
+            ocp_b, state_b, x0_b = _batch_inputs(tick, batch, config.noise, config.seed)
+            prepared = prep_b(ocp_b, state_b)
+            t_prep = _median_time(prep_b, ocp_b, state_b, repeats=config.repeats)
+            t_feed = _median_time(feed_b, prepared, x0_b, repeats=config.repeats)
+            t_step = _median_time(step_b, ocp_b, state_b, x0_b, repeats=config.repeats)
+            _, result = feed_b(prepared, x0_b)
+            break
+        except Exception as err:  # noqa: BLE001 - only resource exhaustion is expected
+            if not _is_resource_exhausted(err) or batch == 1:
+                raise
+            batch //= 2
     iterations = int(np.asarray(result.stats.iterations).max())
 
     rate_f, rate_b = matmul["flops_per_s"], bandwidth["bytes_per_s"]
@@ -197,9 +205,9 @@ def run(config: FloorConfig, progress: bool = True) -> dict:
     floor_iter = _floor_time(iteration_work, rate_f, rate_b)
     floor_step = None if floor_prep is None or floor_iter is None else (
         floor_prep + iterations * floor_iter)
-    measured_per_robot = t_step / config.batch
+    measured_per_robot = t_step / batch
     result_row = {
-        "N": config.N, "dtype": config.dtype, "batch": config.batch,
+        "N": config.N, "dtype": config.dtype, "batch": batch, "batch_requested": config.batch,
         "rates": {"bandwidth": bandwidth, "batched_matmul": matmul,
                   "sequential_step": sequential},
         "work": {"prepare_xla_cost_analysis": prep_cost, "prepare_floor": prep_min,
@@ -208,7 +216,7 @@ def run(config: FloorConfig, progress: bool = True) -> dict:
             "prepare_s": t_prep, "feedback_s": t_feed, "rti_step_s": t_step,
             "qp_iterations_max": iterations,
             "qp_iterations_mean": float(np.asarray(result.stats.iterations).mean()),
-            "steps_per_s": config.batch / t_step,
+            "steps_per_s": batch / t_step,
         },
         "floor": {
             "prepare_s_per_robot": floor_prep, "qp_iteration_s_per_robot": floor_iter,

@@ -96,7 +96,11 @@ def run_dtype(dtype: str, config: ThroughputConfig, progress: bool = True) -> di
     for B in config.batches:
         row = {"batch": B}
         rows.append(row)
-        if previous is not None and previous["median_s"] * B / previous["batch"] > config.max_call_s:
+        # The time guard extrapolates linearly from the last batch, which holds on a CPU; a GPU's
+        # call time grows far slower than B until the device is full (its memory check guards).
+        linear = jax.default_backend() == "cpu"
+        if linear and previous is not None and (
+                previous["median_s"] * B / previous["batch"] > config.max_call_s):
             row.update(status="skipped_time",
                        reason=f"predicted {previous['median_s'] * B / previous['batch']:.0f} s "
                               f"per call > max_call_s = {config.max_call_s:g}")
