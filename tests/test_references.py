@@ -256,10 +256,12 @@ def test_problem_footholds(name):
                 moved += 1
                 assert 0.02 < np.linalg.norm(feet[k, i] - feet[k - 1, i]) < 0.2
     assert moved > 0
-    # Hips over the feet at the reference: C p_hf close to (0, 0, -0.55) at stage 0.
+    # Hips over the feet at the reference: C p_hf close to (0, 0, -0.55) at stage 0 (on the
+    # inclined planes only horizontally: the feet's heights follow the planes).
     hf = np.asarray(nocp.hip_to_foot(jnp.asarray(s.x_ref[0]), s.foot_positions[0],
                                      prob.ocp.model.hip_offsets[0]))
-    np.testing.assert_allclose(hf, np.tile([0.0, 0.0, -0.55], (4, 1)), atol=0.1)
+    axes = slice(0, 2) if name == "inclined" else slice(0, 3)
+    np.testing.assert_allclose(hf[:, axes], np.tile([0.0, 0.0, -0.55], (4, 1))[:, axes], atol=0.1)
 
 
 # ------------------------------------------------------------------------------------------

@@ -237,8 +237,12 @@ def test_render_batch_trial_picks_one_trial_of_a_vmapped_run(hyq, pd_log, backen
     trials = jax.tree.map(lambda *a: np.stack(a), make_trial(), make_trial(friction=0.8))
     options = dict(width=96, height=64, label=False, fps=25.0)
     picked = render.render_batch_trial(hyq, logs, trials, index=1, **options)
-    np.testing.assert_array_equal(picked, render.render_log(hyq, moved, **options))
-    assert not np.array_equal(picked, render.render_log(hyq, log, **options))
+    # The software rasteriser is not bit-reproducible at a few edge pixels between two renders
+    # of the same scene (seen: 6 of 36,864 values), so compare fractions of differing values.
+    same = np.mean(picked != render.render_log(hyq, moved, **options))
+    other = np.mean(picked != render.render_log(hyq, log, **options))
+    assert same < 1e-3, same
+    assert other > 10 * max(same, 1e-3), (same, other)
 
 
 def test_non_finite_states_are_drawn_at_the_last_finite_pose(hyq, pd_log, backend):
