@@ -18,7 +18,6 @@ import argparse
 import json
 import os
 import pathlib
-import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
@@ -61,12 +60,7 @@ def main(argv=None) -> dict:
             friction=rng.uniform(0.8, 1.2), mass_scale=rng.uniform(0.95, 1.05), dtype=dtype)
             for _ in range(b)]
         batch = jax.tree.map(lambda *a: jnp.stack(a), *trials)
-        start = time.perf_counter()
-        compiled = program.lower(batch, controller).compile()
-        compile_s = time.perf_counter() - start
-        start = time.perf_counter()
-        log = jax.block_until_ready(compiled(batch, controller))
-        wall_s = time.perf_counter() - start
+        log, compile_s, wall_s = rollout.compile_and_run(program, batch, controller)
         quat = log.qpos_base[..., 3:7]
         euler = model.matrix_to_euler(model.quaternion_to_matrix(quat))
         fell = np.asarray(jnp.any(metrics.fallen(log.qpos_base[..., 2], euler), axis=-1))

@@ -17,7 +17,6 @@ import argparse
 import json
 import os
 import pathlib
-import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
@@ -72,12 +71,7 @@ def main(argv=None) -> dict:
                                command_times=(0.0, args.start_delay), push_force=args.push,
                                push_start=args.push_start,
                                push_duration=args.push_duration if any(args.push) else 0.0)
-    start = time.perf_counter()
-    compiled = run.lower(trial, controller).compile()
-    compile_s = time.perf_counter() - start
-    start = time.perf_counter()
-    log = jax.block_until_ready(compiled(trial, controller))
-    run_s = time.perf_counter() - start
+    log, compile_s, run_s = rollout.compile_and_run(run, trial, controller)
     if args.video:
         render.render_log(m, log, args.video, trial=trial, speed=2.0)
 

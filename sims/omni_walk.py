@@ -22,7 +22,6 @@ import argparse
 import json
 import os
 import pathlib
-import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
@@ -103,12 +102,7 @@ def main(argv=None) -> dict:
     trial = rollout.make_trial(
         [(0.0, 0.0, 0.0)] + [c for _, c in segments],
         command_times=[0.0] + [START_DELAY + i * args.segment for i in range(len(segments))])
-    start = time.perf_counter()
-    compiled = run.lower(trial, controller).compile()
-    compile_s = time.perf_counter() - start
-    start = time.perf_counter()
-    log = jax.block_until_ready(compiled(trial, controller))
-    run_s = time.perf_counter() - start
+    log, compile_s, run_s = rollout.compile_and_run(run, trial, controller)
     if args.video:
         render.render_log(m, log, args.video, trial=trial, speed=2.0)
 

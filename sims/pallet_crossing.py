@@ -27,7 +27,6 @@ import argparse
 import json
 import os
 import pathlib
-import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
@@ -124,12 +123,7 @@ def main(argv=None) -> dict:
     stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
     program = jax.jit(jax.vmap(run))
     bt, bc = stack(trials), stack(controllers)
-    start = time.perf_counter()
-    compiled = program.lower(bt, bc).compile()
-    compile_s = time.perf_counter() - start
-    start = time.perf_counter()
-    logs = jax.block_until_ready(compiled(bt, bc))
-    wall_s = time.perf_counter() - start
+    logs, compile_s, wall_s = rollout.compile_and_run(program, bt, bc)
     if args.video:
         render.render_batch_trial(m, logs, bt, args.video, speed=2.0)
 

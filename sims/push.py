@@ -19,7 +19,6 @@ import argparse
 import json
 import os
 import pathlib
-import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
@@ -83,12 +82,7 @@ def main(argv=None) -> dict:
                                  push_duration=args.duration) for _, _, f in cases]
     program = jax.jit(jax.vmap(run))
     batch_t, batch_c = stack(trials), stack([c for _, c, _ in cases])
-    start = time.perf_counter()
-    compiled = program.lower(batch_t, batch_c).compile()
-    compile_s = time.perf_counter() - start
-    start = time.perf_counter()
-    logs = jax.block_until_ready(compiled(batch_t, batch_c))
-    wall_s = time.perf_counter() - start
+    logs, compile_s, wall_s = rollout.compile_and_run(program, batch_t, batch_c)
     if args.video:
         render.render_batch_trial(m, logs, batch_t, args.video, speed=2.0)
 

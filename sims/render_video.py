@@ -75,12 +75,8 @@ def main(argv=None) -> dict:
                                boxes=boxes)
     controller = rollout.default_controller(m, gait_lib.walk(), heightmap=heightmap)
     run = jax.jit(rollout.make_rollout(m, rollout.SimConfig(ticks=ticks)))
-    start = time.perf_counter()
-    compiled = run.lower(trial, controller).compile()
-    compile_s = time.perf_counter() - start
-    start = time.perf_counter()
-    log = jax.tree.map(np.asarray, jax.block_until_ready(compiled(trial, controller)))
-    run_s = time.perf_counter() - start
+    log, compile_s, run_s = rollout.compile_and_run(run, trial, controller)
+    log = jax.tree.map(np.asarray, log)
 
     start = time.perf_counter()
     height_px = args.height_px or args.width * 9 // 16

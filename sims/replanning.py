@@ -16,7 +16,6 @@ import argparse
 import json
 import os
 import pathlib
-import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
@@ -53,12 +52,7 @@ def main(argv=None) -> dict:
     for name, every in RATES.items():
         run = jax.jit(rollout.make_rollout(
             m, rollout.SimConfig(ticks=ticks, log_every=2, replan_every=every)))
-        start = time.perf_counter()
-        compiled = run.lower(trial, controller).compile()
-        compile_s = time.perf_counter() - start
-        start = time.perf_counter()
-        log = jax.block_until_ready(compiled(trial, controller))
-        run_s = time.perf_counter() - start
+        log, compile_s, run_s = rollout.compile_and_run(run, trial, controller)
         s = rollout.summarize(log, settle_time=1.0)
         end = s["fall_time_s"] if s["fell"] else args.seconds
         t = np.asarray(log.time)

@@ -27,6 +27,7 @@ trunk mass scale; ``ControllerParams``: WBC gains, generator parameters, weights
 from __future__ import annotations
 
 import dataclasses
+import time
 from typing import Callable, NamedTuple
 
 import jax
@@ -586,6 +587,17 @@ def make_rollout(mj_model: mujoco.MjModel, config: SimConfig,
         return SimLog(**flat, **tick_logs)
 
     return run
+
+
+def compile_and_run(program, *args):
+    """Lower, compile and run a jitted ``program`` once on ``args``: (output, ready; compile
+    seconds; run seconds), the split every ``sims/`` script reports."""
+    start = time.perf_counter()
+    compiled = program.lower(*args).compile()
+    compile_s = time.perf_counter() - start
+    start = time.perf_counter()
+    out = jax.block_until_ready(compiled(*args))
+    return out, compile_s, time.perf_counter() - start
 
 
 def summarize(log: SimLog, friction_coefficient=0.7, settle_time: float = 1.0) -> dict:
