@@ -38,6 +38,12 @@ DEFAULT_FORCE_WEIGHT = 1000.0  # T = 1000 I of (17)
 # Not given in the paper (our choices): swing apex height H_sw of (19) and the gains of the
 # "low-impedance" joint-space PD (section VI-E); HyQ's 150 Nm torque limit (URDF).
 DEFAULT_SWING_HEIGHT = 0.1
+# Terrain clearance of the swing (our addition to (19), see ``swing_apex_height``): the foot
+# sphere passes this far above the heightmap between lift-off and touchdown, with the apex
+# height raised up to DEFAULT_SWING_HEIGHT_MAX where an edge needs it.
+DEFAULT_SWING_CLEARANCE = 0.08
+DEFAULT_SWING_HEIGHT_MAX = 0.25
+SWING_TERRAIN_SAMPLES = 24
 DEFAULT_JOINT_STIFFNESS = 200.0
 DEFAULT_JOINT_DAMPING = 10.0
 DEFAULT_TORQUE_LIMIT = 150.0
@@ -53,7 +59,9 @@ class WBCParams(NamedTuple):
     friction_coefficient: mu of the QP's friction pyramids (17b), per foot         (4,)
     force_min:            lower bound of the normal force (contact frame)          (4,)
     force_max:            upper bound of the normal force                          (4,)
-    swing_height:         H_sw of (19)                                             ()
+    swing_height:         H_sw of (19) (the smallest apex height)                 ()
+    swing_clearance:      clearance of the swing above the heightmap [m]           ()
+    swing_height_max:     largest apex height the clearance may ask for [m]        ()
     joint_stiffness:      joint PD proportional gains [Nm/rad]                     (12,)
     joint_damping:        joint PD derivative gains [Nm s/rad]                     (12,)
     torque_limit:         symmetric joint torque limit [Nm]                        (12,)
@@ -67,6 +75,8 @@ class WBCParams(NamedTuple):
     force_min: Array
     force_max: Array
     swing_height: Array
+    swing_clearance: Array
+    swing_height_max: Array
     joint_stiffness: Array
     joint_damping: Array
     torque_limit: Array
@@ -86,6 +96,8 @@ def default_params(dtype=jnp.float64) -> WBCParams:
         force_min=a(DEFAULT_FORCE_MIN, (NUM_FEET,)),
         force_max=a(DEFAULT_FORCE_MAX, (NUM_FEET,)),
         swing_height=a(DEFAULT_SWING_HEIGHT),
+        swing_clearance=a(DEFAULT_SWING_CLEARANCE),
+        swing_height_max=a(DEFAULT_SWING_HEIGHT_MAX),
         joint_stiffness=a(DEFAULT_JOINT_STIFFNESS, (3 * NUM_FEET,)),
         joint_damping=a(DEFAULT_JOINT_DAMPING, (3 * NUM_FEET,)),
         torque_limit=a(DEFAULT_TORQUE_LIMIT, (3 * NUM_FEET,)),
@@ -277,6 +289,54 @@ def swing_trajectory(
     return lift_off + rot @ p_s, rot @ v_s
 
 
+def swing_terrain_points(lift_off: Array, touch_down: Array, terrain_height,
+                         foot_radius: float, samples: int = SWING_TERRAIN_SAMPLES) -> Array:
+    """Heightmap points under the swing of one foot: ``samples`` points evenly on the
+    horizontal segment between the foot centres ``lift_off`` and ``touch_down`` (3,), at least
+    ``foot_radius`` from either end (the feet's own support), with z from ``terrain_height``
+    (a function (K, 2) -> (K,), e.g. ``functools.partial(terrain.height, heightmap)``).
+
+    Returns points (K, 3) and a mask (K,) (False where the horizontal step is shorter than
+    two radii: nothing lies between the feet)."""
+    step = touch_down[:2] - lift_off[:2]
+    length = jnp.linalg.norm(step)
+    margin = jnp.minimum(foot_radius / jnp.where(length > 0, length, 1.0), 0.5)
+    u = margin + (1.0 - 2.0 * margin) * jnp.linspace(0.0, 1.0, samples, dtype=step.dtype)
+    xy = lift_off[:2] + u[:, None] * step
+    points = jnp.concatenate([xy, terrain_height(xy)[:, None]], axis=1)
+    return points, jnp.broadcast_to(length > 2.0 * foot_radius, u.shape)
+
+
+def swing_apex_height(lift_off: Array, touch_down: Array, points: Array, mask: Array,
+                      height: Array, clearance: Array, height_max: Array,
+                      foot_radius: float) -> Array:
+    """Apex height H (19) of one swing that keeps the foot ``clearance`` above the terrain.
+
+    Not in the paper.  The semi-ellipse (19) lies in the swing frame S (``swing_frame``),
+    whose Z axis leans forward on a step down: with the paper's shape and a fixed H the foot
+    comes down onto the lower ground moving backwards and, for a lift-off less than about
+    0.2 m before a pallet's edge, its sphere crosses the edge at the pallet top's height
+    (Fig. 9's falls).  In S a terrain point (X_k, Z_k) lies under the ellipse's arc at
+    X_k, whose height is H s_k with s_k = sqrt(1 - (2 X_k / L - 1)^2); the foot centre clears
+    it by ``foot_radius`` + ``clearance`` s_k (the clearance fades out at lift-off and
+    touchdown, where the foot rests on the terrain) if
+
+        H >= clearance + (Z_k + foot_radius) / s_k.
+
+    H is the largest of ``height`` (H_sw) and these bounds over the ``points`` (K, 3) where
+    ``mask`` holds, capped at ``height_max``.  On flat ground it is H_sw.
+    """
+    rot = swing_frame(lift_off, touch_down)
+    length = jnp.linalg.norm(touch_down - lift_off)
+    local = (points - lift_off) @ rot  # (K, 3): S coordinates (X, Y, Z)
+    u = local[:, 0] / jnp.where(length > 0, length, 1.0)
+    s = jnp.sqrt(jnp.clip(1.0 - (2.0 * u - 1.0) ** 2, 0.0, 1.0))
+    inside = mask & (u > 0.0) & (u < 1.0)
+    need = clearance + jnp.maximum(local[:, 2] + foot_radius, 0.0) / jnp.maximum(s, 1e-3)
+    need = jnp.max(jnp.where(inside, need, 0.0))
+    return jnp.clip(jnp.maximum(height, need), height, jnp.maximum(height, height_max))
+
+
 def foot_references(
     contact_flags: Array, stance_positions: Array, lift_off: Array, touch_down: Array,
     elapsed: Array, duration: Array, height: Array,
@@ -285,14 +345,13 @@ def foot_references(
     ``stance_positions`` (zero velocity), swing feet follow (19).
 
     contact_flags (4,), stance_positions, lift_off, touch_down (4, 3), elapsed, duration (4,),
-    height ().
+    height () or per foot (4,) (``swing_apex_height``).
     """
-    def one(lo, td, te, tsw):
-        return swing_trajectory(lo, td, te, tsw, height)
-
+    heights = jnp.broadcast_to(height, (NUM_FEET,))
     swing_p, swing_v = [], []
     for i in range(NUM_FEET):
-        p, v = one(lift_off[i], touch_down[i], elapsed[i], duration[i])
+        p, v = swing_trajectory(lift_off[i], touch_down[i], elapsed[i], duration[i],
+                                heights[i])
         swing_p.append(p)
         swing_v.append(v)
     stance = contact_flags[:, None] > 0.5
@@ -453,6 +512,8 @@ __all__ = [
     "feedforward_wrench",
     "foot_jacobians",
     "foot_references",
+    "swing_apex_height",
+    "swing_terrain_points",
     "force_constraints",
     "joint_pd",
     "joint_torques",

@@ -308,3 +308,57 @@ def test_external_force_estimate_keeps_hyq_walking_under_the_fig12_push():
     estimate = np.asarray(logs.external_force[0])[late]
     assert 150.0 < estimate[:, 1].mean() < 350.0 and np.all(estimate[:, 2] == 0.0)
     assert np.all(np.asarray(logs.external_force[1]) == 0.0)
+
+
+def test_late_swing_keeps_its_locked_foothold(setup):
+    # From foothold_lock (half) of a swing on, the touchdown point of the swing in progress is
+    # the locked one (x-y; z and normal from the map) over that swing and the stance after it;
+    # earlier in the swing, for legs in stance and for later swings the footholds are (13)'s.
+    hm, model, x, feet = setup
+    hm = terrain.add_boxes(hm, terrain.pallet_boxes(lengths=[1.0], heights=[0.15], gaps=[],
+                                                    start=0.0, width=3.0))
+    rng = np.random.default_rng(5)
+    locked = np.concatenate([np.asarray(feet)[:, :2] + rng.uniform(-0.1, 0.1, (4, 2)),
+                             np.full((4, 1), 9.0)], axis=1)
+    walk = gait.walk()
+    params = generator_params(walk)
+    command = make_command((0.1, 0.0), 0.0)
+    swing = 0.15  # of the cycle: duty factor 0.85
+    for progress, held in ((0.3, False), (0.6, True)):
+        state = gait.initial_state(0.05 + progress * swing)  # LF (offset 0.05) in swing
+        free, _ = generate_jit(x, feet, command, state, hm, model, params, horizon=N)
+        kept, _ = generate_jit(x, feet, command, state, hm, model, params, horizon=N,
+                               locked_footholds=jnp.asarray(locked))
+        flags = np.asarray(free.contact_flags)
+        assert flags[0, 0] < 0.5 and np.all(flags[0, 1:] > 0.5)
+        stance = np.flatnonzero(flags[:, 0] > 0.5)
+        lift = stance[0] + np.argmax(flags[stance[0]:, 0] < 0.5)  # LF's next lift-off
+        current = np.arange(N) < lift
+        if held:
+            np.testing.assert_allclose(kept.foot_positions[current, 0, :2],
+                                       np.broadcast_to(locked[0, :2], (current.sum(), 2)))
+            z = terrain.height(hm, jnp.asarray(locked[:1, :2]))[0]
+            np.testing.assert_allclose(kept.foot_positions[current, 0, 2], z)
+            assert abs(float(z) - 0.15) < 1e-12 or abs(float(z)) < 1e-12
+            np.testing.assert_allclose(kept.contact_normals[current, 0],
+                                       np.broadcast_to(terrain.normal(
+                                           hm, jnp.asarray(locked[:1, :2]))[0], (current.sum(), 3)))
+            assert np.abs(np.asarray(free.foot_positions[current, 0, :2]) - locked[0, :2]).max() \
+                > 0.01
+        else:
+            np.testing.assert_allclose(kept.foot_positions[current, 0],
+                                       free.foot_positions[current, 0])
+        np.testing.assert_allclose(kept.foot_positions[~current, 0],
+                                   free.foot_positions[~current, 0])
+        np.testing.assert_allclose(kept.foot_positions[:, 1:], free.foot_positions[:, 1:])
+    never, _ = generate_jit(x, feet, command, gait.initial_state(0.05 + 0.9 * swing), hm, model,
+                            generator_params(walk, foothold_lock=1.01), horizon=N,
+                            locked_footholds=jnp.asarray(locked))
+    free, _ = generate_jit(x, feet, command, gait.initial_state(0.05 + 0.9 * swing), hm, model,
+                           params, horizon=N)
+    np.testing.assert_allclose(never.foot_positions, free.foot_positions)
+    with pytest.raises(ValueError, match="locked_footholds"):
+        generate(x, feet, command, gait.initial_state(0.0), hm, model, params, horizon=N,
+                 locked_footholds=jnp.zeros((4, 2)))
+    with pytest.raises(ValueError, match="foothold_lock"):
+        generator_params(foothold_lock=-0.5)

@@ -87,6 +87,7 @@ def _pd_log(m, seconds=0.4, push=(0.0, 150.0, 0.0)):
         time=s["time"], qpos_base=s["qpos_base"], qvel_base=np.zeros((n, 6)), state=s["state"],
         planned_state=s["state"], command=np.zeros((n, 3)), wbc_forces=np.zeros((n, 12)),
         contact_forces=np.zeros((n, 12)), foot_positions=s["foot_positions"],
+        foot_targets=s["foot_positions"],
         contact_flags=np.ones((n, 4)), measured_contacts=np.ones((n, 4)),
         zmp_margin_wbc=np.zeros(n), wbc_qp_status=np.zeros(n, int), tick_time=t["tick_time"],
         planned_forces=np.zeros((k, 12)), planned_flags=t["planned_flags"],

@@ -217,6 +217,7 @@ def _random_log(rng, fall_at=None, samples=120, ticks=12) -> SimLog:
         planned_state=a(state), command=a(np.tile([0.1, 0.0, 0.05], (samples, 1))),
         wbc_forces=a(forces.reshape(samples, 12) * 0.9),
         contact_forces=a(forces.reshape(samples, 12)), foot_positions=a(feet),
+        foot_targets=a(feet),
         contact_flags=a(flags), measured_contacts=a((rng.uniform(size=(samples, 4)) > 0.3) * 1.),
         zmp_margin_wbc=a(margin), wbc_qp_status=a(rng.integers(0, 4, samples)),
         tick_time=a(np.arange(ticks) * 0.04), planned_forces=a(plan.reshape(ticks, 12)),

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from nmpc_jax import kinematics, model, wbc
+from nmpc_jax import kinematics, model, terrain, wbc
 from nmpc_jax.qp.dense import DenseIPMOptions, DenseQP, solve_dense_qp
 from nmpc_jax.rotations import rotation_matrix
 from nmpc_jax.types import Status
@@ -267,3 +267,56 @@ def test_wbc_update_at_rest_is_gravity_compensation(hyq, mjx_forward):
     np.testing.assert_allclose(cmd.joint_velocities, 0.0, atol=1e-10)
     tau = wbc.total_torque(cmd, q, jnp.zeros(12), p)
     np.testing.assert_allclose(tau, cmd.feedforward_torque, atol=1e-6)
+
+
+def _box_distance(points, lo, hi):
+    """Euclidean distance of points (K, 3) to the solid axis-aligned box [lo, hi]."""
+    d = np.maximum(np.maximum(lo - points, points - hi), 0.0)
+    return np.linalg.norm(d, axis=1)
+
+
+_swing_path = jax.jit(jax.vmap(lambda lo, td, t, h: wbc.swing_trajectory(lo, td, t, 0.5, h)[0],
+                               in_axes=(None, None, 0, None)))
+_apex = jax.jit(lambda lo, td, hm, *args: wbc.swing_apex_height(
+    lo, td, *wbc.swing_terrain_points(lo, td, lambda xy: terrain.height(hm, xy), args[-1]),
+    *args))
+
+
+def test_swing_apex_height_clears_pallet_edges():
+    """Random steps down from and up onto a pallet: with the apex height of
+    ``swing_apex_height`` (from the heightmap) the foot sphere of the semi-ellipse (19) stays
+    off the box (distance checked against the box itself, not the map); with the fixed
+    H_sw = 0.1 of (19) it hits the edge in some of the same steps; on flat ground H = H_sw."""
+    radius, h_sw, clearance, h_max = 0.02, 0.1, 0.04, 0.25
+    rng = np.random.default_rng(3)
+    edge, hits_fixed = 1.0, 0
+    for case in range(40):
+        top = rng.uniform(0.13, 0.17)
+        box = terrain.pallet_boxes(lengths=[1.0], heights=[top], gaps=[], start=edge - 1.0,
+                                   width=1.6)
+        hm = terrain.add_boxes(terrain.flat(x_range=(-0.5, 2.0), y_range=(-1, 1)), box)
+        y = rng.uniform(-0.4, 0.4)
+        on_top = np.array([edge - rng.uniform(0.08, 0.3), y, top + radius])
+        below = np.array([edge + rng.uniform(0.06, 0.25), y + rng.uniform(-0.05, 0.05),
+                          radius])
+        # Even cases step down (forwards), odd ones step back up onto the pallet.
+        lo, td = (on_top, below) if case % 2 == 0 else (below, on_top)
+        lo, td = jnp.asarray(lo), jnp.asarray(td)
+        h = float(_apex(lo, td, hm, h_sw, clearance, h_max, radius))
+        assert h_sw <= h <= h_max
+        times = np.linspace(0.0, 0.5, 401)
+        lo_box = np.array([edge - 1.0, -0.8, -1.0])
+        hi_box = np.array([edge, 0.8, top])
+        for height, fixed in ((h, False), (h_sw, True)):
+            path = np.asarray(_swing_path(lo, td, times, height))
+            gap = _box_distance(path, lo_box, hi_box).min() - radius
+            if fixed:
+                hits_fixed += gap < -1e-3
+            else:
+                assert gap > -1e-6, (case, h, gap)
+    assert hits_fixed > 0  # the check can fail: the paper's fixed height clips edges
+    # Flat ground (and stepping in place): the apex height stays H_sw.
+    hm = terrain.flat(x_range=(-0.5, 2.0), y_range=(-1, 1))
+    for td in (jnp.array([0.3, 0.05, radius]), jnp.array([0.0, 0.0, radius])):
+        lo = jnp.array([0.0, 0.0, radius])
+        assert float(_apex(lo, td, hm, h_sw, clearance, h_max, radius)) == h_sw

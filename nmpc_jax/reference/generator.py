@@ -88,6 +88,9 @@ from nmpc_jax.types import NUM_FEET, NX, Array, ModelData, StageData
 DEFAULT_DISTURBANCE_GAIN = 0.0
 PUSH_DISTURBANCE_GAIN = 0.5
 DEFAULT_DISTURBANCE_LIMIT = 400.0
+# Touchdown points are held from half of a swing on (``_foothold_lock``; not in the paper): at
+# 0.1 m/s the hip moves 1.5 cm in the last half of a 0.3 s swing.
+DEFAULT_FOOTHOLD_LOCK = 0.5
 
 
 class Command(NamedTuple):
@@ -122,6 +125,9 @@ class GeneratorParams(NamedTuple):
     disturbance_gain:     beta of the external-force estimate (module docstring);
                           0 = no estimate (the paper's NMPC)                       ()
     disturbance_limit:    d_max, bound of each component of the estimate [N]      ()
+    foothold_lock:        fraction of a swing after which its touchdown point is
+                          held (``generate``'s ``locked_footholds``); >= 1: never
+                          (the paper's continuous update)                          ()
     """
 
     gait: GaitParams
@@ -137,6 +143,7 @@ class GeneratorParams(NamedTuple):
     velocity_feedback: Array
     disturbance_gain: Array
     disturbance_limit: Array
+    foothold_lock: Array
 
 
 def make_command(velocity=(0.0, 0.0), yaw_rate=0.0, dtype=jnp.float64) -> Command:
@@ -159,6 +166,7 @@ def generator_params(
     velocity_feedback=0.0,
     disturbance_gain=DEFAULT_DISTURBANCE_GAIN,
     disturbance_limit=DEFAULT_DISTURBANCE_LIMIT,
+    foothold_lock=DEFAULT_FOOTHOLD_LOCK,
     dtype=jnp.float64,
 ) -> GeneratorParams:
     """GeneratorParams with the paper's defaults (walk gait, mu = 0.7, 0 <= f_z <= 500 N,
@@ -187,6 +195,7 @@ def generator_params(
         velocity_feedback=jnp.asarray(velocity_feedback, dtype),
         disturbance_gain=jnp.asarray(disturbance_gain, dtype),
         disturbance_limit=jnp.asarray(disturbance_limit, dtype),
+        foothold_lock=jnp.asarray(foothold_lock, dtype),
     )
     validate_params(params)
     return params
@@ -215,6 +224,7 @@ def validate_params(params: GeneratorParams) -> None:
         "velocity_feedback": (params.velocity_feedback, ()),
         "disturbance_gain": (params.disturbance_gain, ()),
         "disturbance_limit": (params.disturbance_limit, ()),
+        "foothold_lock": (params.foothold_lock, ()),
     }
     for name, (value, shape) in shapes.items():
         if np.shape(value) != shape:
@@ -228,6 +238,7 @@ def validate_params(params: GeneratorParams) -> None:
         ("velocity_feedback", params.velocity_feedback, lambda v: v >= 0, "non-negative (s)"),
         ("disturbance_gain", params.disturbance_gain, lambda v: (v >= 0) & (v <= 1), "in [0, 1]"),
         ("disturbance_limit", params.disturbance_limit, lambda v: v >= 0, "non-negative (N)"),
+        ("foothold_lock", params.foothold_lock, lambda v: v >= 0, "non-negative"),
     )
     for name, value, predicate, what in checks:
         if _is_concrete(value):
@@ -311,6 +322,7 @@ def generate(
     *,
     horizon: int,
     measured_contacts: Array | None = None,
+    locked_footholds: Array | None = None,
     search_radius: int = stepping.DEFAULT_SEARCH_RADIUS,
 ) -> tuple[StageData, GaitState]:
     """StageData of one horizon and the gait state for the next call (section V).
@@ -325,6 +337,9 @@ def generate(
     horizon:           N, static; must match model
     measured_contacts: optional (4,) haptic contacts; when given, the gait counter is first
                        re-synchronised (``gait.synchronize``, Fig. 6)
+    locked_footholds:  optional (4, 3) touchdown points of the swings in progress (the last
+                       plan's); a leg past ``params.foothold_lock`` of its swing keeps its
+                       point (x-y; z from the map) instead of a new one from (13)
     search_radius:     static foothold-search half-width in cells
     returns            (StageData, gait state advanced by params.control_period); stage k of
                        the StageData starts at the (re-synchronised) phase of ``gait_state``
@@ -364,6 +379,7 @@ def generate(
         params.footholds,
         correction_xy=params.velocity_feedback * (x[3:5] - x_ref[0, 3:5]),
         search_radius=search_radius,
+        **_foothold_lock(locked_footholds, gait_state, params),
     )
     stage = make_stage_data(
         x_ref,
@@ -378,6 +394,26 @@ def generate(
         hip_to_foot_ref=jnp.broadcast_to(params.hip_to_foot_ref, (horizon, NUM_FEET, 3)),
     )
     return stage, advance(gait_state, params)
+
+
+def _foothold_lock(locked_footholds, gait_state: GaitState, params: GeneratorParams) -> dict:
+    """``plan_footholds`` arguments that hold the touchdown points of late swings.
+
+    Why (not in the paper): the foothold adaptation moves a touchdown point that the nominal
+    (13) brings near an edge to the nearest safe cell, so as the hip advances the point jumps
+    across the unsafe band (10 cm for a 5 cm margin).  Late in a swing the foot cannot follow:
+    in Fig. 9 a front foot descending onto a pallet had its target jump 14 cm beyond the edge
+    at 87 % of the swing, was pulled down short of the edge and landed on it."""
+    if locked_footholds is None:
+        return {}
+    if np.shape(locked_footholds) != (NUM_FEET, 3):
+        raise ValueError(f"locked_footholds must have shape (4, 3), got "
+                         f"{np.shape(locked_footholds)}.")
+    gait = params.gait
+    progress = gait_lib.leg_phase(gait_state.phase, gait) * gait.cycle_time / jnp.maximum(
+        gait_lib.swing_duration(gait), 1e-9)
+    return dict(locked_xy=jnp.asarray(locked_footholds)[:, 0:2],
+                lock=progress >= params.foothold_lock)
 
 
 def update_disturbance(

@@ -113,6 +113,13 @@ def _candidate_offsets(search_radius: int, dtype) -> Array:
     return jnp.stack([a.ravel(), b.ravel()], axis=-1)  # (C, 2) in cells
 
 
+def _is_safe(heightmap: Heightmap, xy: Array, params: FootholdParams, clearance=None) -> Array:
+    """Admissible footholds: edge distance >= margin and slope <= max_slope.  (..., 2) -> (...)"""
+    if clearance is None:
+        clearance = terrain.edge_distance(heightmap, xy)
+    return (clearance >= params.margin) & (terrain.slope(heightmap, xy) <= params.max_slope)
+
+
 def adapt_foothold(
     heightmap: Heightmap,
     nominal_xy: Array,
@@ -135,7 +142,7 @@ def adapt_foothold(
     offsets = _candidate_offsets(search_radius, dtype)
     candidates = nominal_xy[..., None, :] + heightmap.resolution * offsets  # (..., C, 2)
     clearance = terrain.edge_distance(heightmap, candidates)
-    safe = (clearance >= params.margin) & (terrain.slope(heightmap, candidates) <= params.max_slope)
+    safe = _is_safe(heightmap, candidates, params, clearance)
     # Squared offsets are integers (cells^2); the clearance term lies in [0, 0.49] and only breaks
     # ties between candidates at the same distance.
     cap = terrain.EDGE_DISTANCE_CAP_CELLS * heightmap.resolution
@@ -187,10 +194,14 @@ def plan_footholds(
     params: FootholdParams,
     *,
     correction_xy: Array | None = None,
+    locked_xy: Array | None = None,
+    lock: Array | None = None,
     search_radius: int = DEFAULT_SEARCH_RADIUS,
 ) -> Footholds:
     """Footholds of every stage: (13) at every possible touchdown sample, plus
-    ``correction_xy``, adapted to the terrain, then held as in (12).
+    ``correction_xy``, adapted to the terrain, then held as in (12).  A leg with ``lock`` set
+    that is in swing at stage 0 keeps ``locked_xy`` as the touchdown point of that swing (the
+    swing in progress; its later swings are planned as usual).
 
     x_ref:          reference states; uses p_c x-y, v_c x-y and yaw       (N + 1, 12)
     contact_flags:  delta                                                 (N, 4)
@@ -201,6 +212,8 @@ def plan_footholds(
     step_scale:     alpha, per leg                                        (4,) or ()
     correction_xy:  optional world x-y shift of every touchdown point, e.g. the velocity
                     feedback of ``generator`` (capture-point step adjustment)  (2,)
+    locked_xy:      optional touchdown points of the swings in progress, world x-y (4, 2)
+    lock:           which legs keep them (bool (4,); needed with ``locked_xy``)
     returns         Footholds (N, 4, ...); feet in a stance phase that is already in progress
                     keep their measured position, with the terrain normal below them and
                     ``safe = True``
@@ -226,6 +239,23 @@ def plan_footholds(
         nominal = nominal + jnp.asarray(correction_xy, nominal.dtype)
     planned = adapt_foothold(heightmap, nominal, params, search_radius=search_radius)
     index, use_current = foothold_schedule(contact_flags)
+    if locked_xy is not None:
+        if lock is None or np.shape(locked_xy) != (NUM_FEET, 2) or np.shape(lock) != (NUM_FEET,):
+            raise ValueError("locked_xy (4, 2) needs lock (4,), got shapes "
+                             f"{np.shape(locked_xy)} and {np.shape(lock)}.")
+        locked_xy = jnp.asarray(locked_xy, nominal.dtype)
+        # Sample of the touchdown that ends the swing in progress (index of a swing stage 0).
+        current = (jnp.arange(n + 1)[:, None] == index[0][None, :]) & (
+            jnp.asarray(lock) & (contact_flags[0] < 0.5))[None, :]
+        held = Footholds(
+            positions=jnp.concatenate(
+                [locked_xy, terrain.height(heightmap, locked_xy)[:, None]], axis=-1),
+            normals=terrain.normal(heightmap, locked_xy),
+            safe=_is_safe(heightmap, locked_xy, params),
+        )
+        planned = jax.tree.map(
+            lambda h, p: jnp.where(current.reshape(current.shape + (1,) * (p.ndim - 2)), h, p),
+            held, planned)
     current_normals = terrain.normal(heightmap, foot_positions[:, 0:2])
     keep = use_current[..., None]
     return Footholds(

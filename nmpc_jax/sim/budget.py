@@ -65,11 +65,12 @@ def replay_timing(mj_model, config: SimConfig, trial: Trial, controller: Control
     loop = _make_loop(mj_model, config, srbd)
 
     def start(tr, c):
-        carry0 = loop(tr, c).carry0
-        return carry0.rti, carry0.gait
+        one = loop(tr, c)
+        up = np.asarray([0.0, 0.0, 1.0])
+        return one.carry0.rti, one.carry0.gait, one.carry0.feet.touchdown - one.foot_radius * up
 
-    def reference(tr, c, gait, x, sites, measured, t, force):
-        problem, gait_next = loop(tr, c).reference(gait, x, sites, measured, t)
+    def reference(tr, c, gait, x, sites, measured, t, force, locked):
+        problem, gait_next = loop(tr, c).reference(gait, x, sites, measured, t, locked)
         if force is not None:  # the closed loop's external-force estimate of this tick
             problem = problem._replace(model=generator.with_external_force(problem.model,
                                                                            force))
@@ -80,14 +81,17 @@ def replay_timing(mj_model, config: SimConfig, trial: Trial, controller: Control
     step = jax.jit(lambda problem, state, x: rti.rti_step(problem, state, x, config.rti))
     shift = jax.jit(rti.shift)
 
-    state, gait = init(trial, controller)
+    state, gait, locked0 = init(trial, controller)
     t_ref, t_rti, deviation, iterations = [], [], 0.0, []
     for k in range(-1, n):  # k = -1: the compiling call on tick 0's data, not timed
         i = max(k, 0)
         s = i * per_tick
         force = None if getattr(log, "external_force", None) is None else log.external_force[i]
+        # The footholds held late in a swing are the last plan's (its stage-0 footholds are
+        # those of the swings in progress); tick 0 has none in progress.
+        locked = log.planned_feet[i - 1] if i > 0 else locked0
         args = (log.state[s], log.foot_positions[s], log.measured_contacts[s], log.tick_time[i],
-                force)
+                force, locked)
         t0 = time.perf_counter()
         problem, gait_next = jax.block_until_ready(reference(trial, controller, gait, *args))
         t1 = time.perf_counter()

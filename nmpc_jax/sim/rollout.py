@@ -280,6 +280,8 @@ class SimLog(NamedTuple):
     wbc_forces:        f^d of the QP (17), world                     (S, 12)
     contact_forces:    simulated contact forces on the feet, world   (S, 12)
     foot_positions:    foot centres, world                           (S, 4, 3)
+    foot_targets:      where the WBC's joint PD puts them: swing (19)
+                       or stance targets, world                      (S, 4, 3)
     contact_flags:     planned (gait counter) flags used by the WBC  (S, 4)
     measured_contacts: detected contacts                             (S, 4)
     zmp_margin_wbc:    (9) of the WBC forces at the actual feet      (S,)
@@ -308,6 +310,7 @@ class SimLog(NamedTuple):
     wbc_forces: Array
     contact_forces: Array
     foot_positions: Array
+    foot_targets: Array
     contact_flags: Array
     measured_contacts: Array
     zmp_margin_wbc: Array
@@ -359,7 +362,9 @@ class _Loop(NamedTuple):
     torque: Callable  # (WBCCommand, qpos, qvel) -> tau (12,), the 1 kHz PD
     push: Callable  # t -> world force on the trunk (3,)
     model_at: Callable  # t -> the plant at time t (``Trial.box_move``)
-    reference: Callable  # (gait, x, foot sites, measured contacts, t) -> (OCPData, gait')
+    reference: Callable  # (gait, x, foot sites, measured contacts, t[, locked footholds])
+    #                      -> (OCPData, gait')
+    foot_radius: float
 
 
 def default_controller(mj_model: mujoco.MjModel, gait: gait_lib.GaitParams | None = None,
@@ -622,13 +627,17 @@ def _make_loop(mj_model: mujoco.MjModel, config: SimConfig,
         def model_at(t: Array) -> mjx.Model:
             return m if trial.box_move is None else place_boxes(m, boxes_at(trial, t))
 
-        def reference(gait_state, x: Array, sites: Array, measured: Array, t: Array):
-            """Reference generator at tick time t (section V) -> (OCPData, next gait state)."""
+        def reference(gait_state, x: Array, sites: Array, measured: Array, t: Array,
+                      locked: Array | None = None):
+            """Reference generator at tick time t (section V) -> (OCPData, next gait state).
+            ``locked``: the footholds of the swings in progress (the last plan's), held late
+            in a swing (``GeneratorParams.foothold_lock``)."""
             command_now = _command_at(trial, t)
             stage, gait_next = generator.generate(
                 x, sites - foot_radius * up, generator.Command(command_now[0:2], command_now[2]),
                 gait_state, heightmap_at(controller, t), model_data, gen, horizon=n,
-                measured_contacts=measured)
+                measured_contacts=measured,
+                locked_footholds=locked)
             return OCPData(model_data, controller.weights, stage), gait_next
 
         def wbc_command(carry: _Carry, j, tick_index, plan: _TickPlan):
@@ -666,9 +675,16 @@ def _make_loop(mj_model: mujoco.MjModel, config: SimConfig,
             stance_target = jnp.where((anchored > 0.5)[:, None], anchor, touchdown)
             elapsed = gait_lib.leg_phase(phase_now, gait) * gait.cycle_time
             duration = gait_lib.swing_duration(gait)
+            # Apex heights of (19) that clear the controller's heightmap (``wbc``).
+            hm = heightmap_at(controller, t0)
+            wp = controller.wbc
+            heights = jax.vmap(lambda lo, td: wbc.swing_apex_height(
+                lo, td, *wbc.swing_terrain_points(lo, td, lambda xy: terrain.height(hm, xy),
+                                                  foot_radius),
+                wp.swing_height, wp.swing_clearance, wp.swing_height_max, foot_radius))(
+                    anchor, touchdown)
             positions, velocities = wbc.foot_references(
-                flags, stance_target, anchor, touchdown, elapsed, duration,
-                controller.wbc.swing_height)
+                flags, stance_target, anchor, touchdown, elapsed, duration, heights)
             ik_base = wbc.desired_base(sample.state, srbd) if config.ik_desired_base else None
             cmd = wbc.wbc_update(controller.wbc, m, d, indices, srbd, sample, flags,
                                  stage.contact_normals[now],
@@ -678,7 +694,8 @@ def _make_loop(mj_model: mujoco.MjModel, config: SimConfig,
             log = dict(
                 time=t0, qpos_base=d.qpos[0:7], qvel_base=d.qvel[0:6], state=x,
                 planned_state=sample.state, command=plan.command, wbc_forces=cmd.forces,
-                contact_forces=contact_forces, foot_positions=sites, contact_flags=flags,
+                contact_forces=contact_forces, foot_positions=sites, foot_targets=positions,
+                contact_flags=flags,
                 measured_contacts=measured,
                 zmp_margin_wbc=metrics.zmp_margin(cmd.forces, sites, flags),
                 wbc_qp_status=cmd.qp_status,
@@ -692,7 +709,8 @@ def _make_loop(mj_model: mujoco.MjModel, config: SimConfig,
             x = estimate(d)
             measured, _ = contacts(d)
             command_now = _command_at(trial, t)
-            problem, gait_next = reference(carry.gait, x, d.site_xpos[foot_sites], measured, t)
+            problem, gait_next = reference(carry.gait, x, d.site_xpos[foot_sites], measured, t,
+                                           carry.feet.touchdown - foot_radius * up)
             # External force on the CoM from the last plan's prediction error, into the model.
             last = carry.plan
             force = jnp.where(k > 0, generator.update_disturbance(
@@ -742,7 +760,8 @@ def _make_loop(mj_model: mujoco.MjModel, config: SimConfig,
                 return replan(carry, k)
             return jax.lax.cond(k % config.replan_every == 0, replan, keep, carry, k)
 
-        return _Loop(m, carry0, tick_plan, wbc_command, torque, push, model_at, reference)
+        return _Loop(m, carry0, tick_plan, wbc_command, torque, push, model_at, reference,
+                     foot_radius)
 
     return loop
 
