@@ -344,6 +344,29 @@ def box_footprint(hm: Heightmap, box: Box) -> Array:
     return (jnp.abs(local_x) <= 0.5 * box.size[0]) & (jnp.abs(local_y) <= 0.5 * box.size[1])
 
 
+def box_outline_distance(boxes: Box, xy) -> np.ndarray:
+    """Horizontal distance of x-y points to the nearest footprint outline of ``boxes`` (the
+    exact geometry, not the map): inside a footprint the distance to its nearest side, outside
+    the distance to the rectangle.  boxes with a leading axis (n,) or none; xy (..., 2) ->
+    (...) (numpy; for analysis, e.g. how far touchdowns land from pallet edges)."""
+    xy = np.asarray(xy, float)
+    if xy.shape[-1:] != (2,):
+        raise ValueError(f"xy must have shape (..., 2), got {xy.shape}.")
+    center = np.atleast_2d(np.asarray(boxes.center, float))
+    size = np.atleast_2d(np.asarray(boxes.size, float))
+    yaw = np.atleast_1d(np.asarray(boxes.yaw, float))
+    best = np.full(xy.shape[:-1], np.inf)
+    for c, s, a in zip(center, size, yaw):
+        d = xy - c
+        local = np.stack([np.cos(a) * d[..., 0] + np.sin(a) * d[..., 1],
+                          -np.sin(a) * d[..., 0] + np.cos(a) * d[..., 1]], axis=-1)
+        excess = np.abs(local) - 0.5 * s  # > 0 outside along that axis
+        outside = np.linalg.norm(np.maximum(excess, 0.0), axis=-1)
+        inside = -np.max(excess, axis=-1)
+        best = np.minimum(best, np.where(np.all(excess <= 0.0, axis=-1), inside, outside))
+    return best
+
+
 def add_boxes(hm: Heightmap, boxes: Box) -> Heightmap:
     """Place boxes on the map: inside a footprint the height becomes max(height, box top).
 
@@ -686,6 +709,7 @@ __all__ = [
     "TerrainOptions",
     "TerrainSample",
     "add_boxes",
+    "box_outline_distance",
     "box_footprint",
     "cell_centers",
     "edge_distance",

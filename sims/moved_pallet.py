@@ -113,8 +113,8 @@ def analyse(args, log, controller, after, update_time, foot_radius):
     before_update = [(tt, leg, p) for tt, leg, p in planned if tt < update_time]
     edges = np.array([rear, front])
 
-    def edge_distance(p):
-        return float(np.min(np.abs(p[0] - edges)))
+    def edge_distance(p):  # to the pallet's outline (front, rear or side edge)
+        return float(terrain.box_outline_distance(after, p[:2]))
 
     adapted = all((on_top(p) and p[0] >= rear) or p[0] <= rear for _, _, p in after_update)
     off_edges = all(edge_distance(p) >= EDGE_CHECK for _, _, p in after_update)

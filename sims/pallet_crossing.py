@@ -144,12 +144,14 @@ def main(argv=None) -> dict:
         fell = np.asarray(metrics.fallen(jnp.asarray(clearance), jnp.asarray(euler)))
         edges = edges_x(boxes)
         tds = touchdowns(log)
-        td_edge = min((float(np.min(np.abs(p[0] - edges))) for _, p in tds), default=np.inf)
+        # Horizontal distance to the nearest pallet outline (front, rear or side edge).
+        td_edge = min((float(terrain.box_outline_distance(boxes, p[:2])) for _, p in tds),
+                      default=np.inf)
         # Planned touchdown points: stage-0 footholds of the legs planned in swing.
         swing = log.planned_flags < 0.5
         targets = log.planned_feet[swing][:, 0]
-        planned_edge = float(np.min(np.abs(targets[:, None] - edges[None]))) if targets.size \
-            else np.inf
+        planned_edge = float(np.min(terrain.box_outline_distance(boxes, targets[:, :2]))) \
+            if targets.size else np.inf
         hind_x = float(log.foot_positions[-1, 2:, 0].max())
         on_first = (state[:, 0] > edges[0]) & (state[:, 0] < edges[1])
         results[name] = {

@@ -410,3 +410,29 @@ def test_foot_distance_from_the_height_field_matches_mujoco_c(rough_plant):
     assert np.max(np.abs(errors)) < 2.5e-3 and np.percentile(np.abs(errors), 90) < 1e-3
     assert min(gaps) < -1e-3 and max(gaps) > 5e-3
     assert rollout._hfield_distance(model.load_model("flat"), radius) is None
+
+
+def test_box_outline_distance_matches_a_sampled_outline():
+    # Yawed boxes: the distance to the nearest outline equals the distance to densely sampled
+    # points of the four sides (within the sampling step), inside and outside the footprints.
+    rng = np.random.default_rng(11)
+    boxes = terrain.Box(center=rng.uniform(-1, 1, (3, 2)), size=rng.uniform(0.3, 1.2, (3, 2)),
+                        height=rng.uniform(0.1, 0.2, 3), yaw=rng.uniform(-np.pi, np.pi, 3))
+    outline = []
+    for c, s, a in zip(boxes.center, boxes.size, boxes.yaw):
+        u = np.linspace(-0.5, 0.5, 2001)
+        local = np.concatenate([np.stack([u * s[0], np.full_like(u, sy * s[1] / 2)], -1)
+                                for sy in (-1, 1)] +
+                               [np.stack([np.full_like(u, sx * s[0] / 2), u * s[1]], -1)
+                                for sx in (-1, 1)])
+        rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        outline.append(local @ rot.T + c)
+    outline = np.concatenate(outline)
+    points = rng.uniform(-2, 2, (400, 2))
+    brute = np.min(np.linalg.norm(points[:, None] - outline[None], axis=-1), axis=1)
+    np.testing.assert_allclose(terrain.box_outline_distance(boxes, points), brute, atol=1e-3)
+    one = terrain.Box(np.zeros(2), np.array([1.0, 0.5]), np.asarray(0.1), np.asarray(0.0))
+    np.testing.assert_allclose(terrain.box_outline_distance(one, [[0.4, 0.0], [0.0, 0.6]]),
+                               [0.1, 0.35])
+    with pytest.raises(ValueError, match="xy"):
+        terrain.box_outline_distance(one, np.zeros(3))
