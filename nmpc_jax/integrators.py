@@ -101,3 +101,45 @@ def discretize(
     if integrator is Integrator.RK4:
         return rk4(g, x, u, args, dt)
     return implicit_midpoint(g, x, u, args, dt, newton_iterations)
+
+
+def implicit_midpoint_jacobians(
+    g: RHS, x: Array, u: Array, args, dt: Array, newton_iterations: int = 4
+) -> tuple[Array, Array, Array]:
+    """(z, A, B) of the implicit midpoint map: z as ``implicit_midpoint``, and its derivatives
+    by the implicit-function theorem written out (the same values as ``jax.jacfwd`` through the
+    custom JVP, with fewer operations: one Jacobian of g at the midpoint and one LU solve with
+    nx + nu right-hand sides):
+
+        F_z = I - dt/2 g_x,   A = F_z^{-1} (I + dt/2 g_x),   B = F_z^{-1} dt g_u.
+    """
+    z = implicit_midpoint(g, x, u, args, dt, newton_iterations)
+    mid = 0.5 * (x + z)
+    g_x, g_u = jax.jacfwd(lambda m, u_: g(m, u_, *args), argnums=(0, 1))(mid, u)
+    eye = jnp.eye(x.shape[0], dtype=x.dtype)
+    half = 0.5 * dt * g_x
+    rhs = jnp.concatenate([eye + half, dt * g_u], axis=1)
+    ab = jax.scipy.linalg.lu_solve(jax.scipy.linalg.lu_factor(eye - half), rhs)
+    return z, ab[:, : x.shape[0]], ab[:, x.shape[0]:]
+
+
+def discretize_with_jacobians(
+    g: RHS,
+    x: Array,
+    u: Array,
+    args,
+    dt: Array,
+    integrator: Integrator = Integrator.IMPLICIT_MIDPOINT,
+    newton_iterations: int = 4,
+) -> tuple[Array, Array, Array]:
+    """(x_next, A, B) = the step of ``discretize`` and its derivatives wrt x and u."""
+    integrator = Integrator(integrator)
+    if integrator is Integrator.IMPLICIT_MIDPOINT:
+        return implicit_midpoint_jacobians(g, x, u, args, dt, newton_iterations)
+
+    def f(x_, u_):
+        z = discretize(g, x_, u_, args, dt, integrator, newton_iterations)
+        return z, z
+
+    (a_mat, b_mat), z = jax.jacfwd(f, argnums=(0, 1), has_aux=True)(x, u)
+    return z, a_mat, b_mat

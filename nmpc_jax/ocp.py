@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nmpc_jax.dynamics import srbd_dynamics
-from nmpc_jax.integrators import Integrator, discretize
+from nmpc_jax.integrators import Integrator, discretize, discretize_with_jacobians
 from nmpc_jax.robot import hyq_params
 from nmpc_jax.rotations import contact_frame, rotation_matrix
 from nmpc_jax.types import (
@@ -204,6 +204,26 @@ def step(
 ) -> Array:
     """x_{k+1} = f(x_k, u_k, a_k), eq. (6), with the stage's model data and parameters a_k."""
     return discretize(
+        srbd_dynamics,
+        x,
+        u,
+        (stage.foot_positions, stage.contact_flags, model.stage_params()),
+        model.dt,
+        integrator,
+        newton_iterations,
+    )
+
+
+def step_jacobians(
+    x: Array,
+    u: Array,
+    model: ModelData,
+    stage: StageData,
+    integrator: Integrator = Integrator.IMPLICIT_MIDPOINT,
+    newton_iterations: int = 4,
+) -> tuple[Array, Array, Array]:
+    """(x_{k+1}, A_k, B_k): ``step`` and its Jacobians wrt x_k and u_k."""
+    return discretize_with_jacobians(
         srbd_dynamics,
         x,
         u,

@@ -124,15 +124,12 @@ def linearize(ocp: OCPData, guess: Trajectory, options: RTIOptions = RTIOptions(
     def one_stage(x, u, x_next, m, w, s):
         # Each function returns its value as auxiliary output, so the (implicit) step and the
         # residual are evaluated once, not once more beside their Jacobians.
-        def f(x_, u_):
-            x_next_ = ocp_lib.step(x_, u_, m, s, options.integrator, options.newton_iterations)
-            return x_next_, x_next_
-
         def res(x_, u_):
             r_ = ocp_lib.stage_residual(x_, u_, m, s)
             return r_, r_
 
-        (a_mat, b_mat), x_plus = jax.jacfwd(f, argnums=(0, 1), has_aux=True)(x, u)
+        x_plus, a_mat, b_mat = ocp_lib.step_jacobians(x, u, m, s, options.integrator,
+                                                      options.newton_iterations)
         (jx, ju), r = jax.jacfwd(res, argnums=(0, 1), has_aux=True)(x, u)
         wr = ocp_lib.stage_residual_weights(w, s)
         wjx, wju = 2.0 * wr[:, None] * jx, 2.0 * wr[:, None] * ju

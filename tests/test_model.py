@@ -7,7 +7,7 @@ import pytest
 
 from nmpc_jax import rotations
 from nmpc_jax.dynamics import srbd_dynamics
-from nmpc_jax.integrators import Integrator, discretize
+from nmpc_jax.integrators import Integrator, discretize, discretize_with_jacobians
 from nmpc_jax.robot import hyq_params
 
 RNG = np.random.default_rng(7)
@@ -180,3 +180,10 @@ def test_discrete_jacobians_match_finite_differences(method):
     np.testing.assert_allclose(a_mat, fd_a, rtol=1e-6, atol=1e-8)
     np.testing.assert_allclose(b_mat, fd_b, rtol=1e-6, atol=1e-10)
     np.testing.assert_allclose(dmass, fd_m, rtol=1e-5, atol=1e-10)
+    # The explicit (x_next, A, B) of the RTI's linearisation: the same step and derivatives.
+    z, a_exp, b_exp = jax.jit(lambda x_, u_: discretize_with_jacobians(
+        srbd_dynamics, x_, u_, (feet, flags, params), dt, method, 4))(x, u)
+    np.testing.assert_allclose(z, f(x, u, params.mass), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(a_exp, a_mat, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(b_exp, b_mat, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(a_exp, fd_a, rtol=1e-6, atol=1e-8)
