@@ -149,7 +149,7 @@ def main(argv=None) -> dict:
                       default=np.inf)
         # Planned touchdown points: stage-0 footholds of the legs planned in swing.
         swing = log.planned_flags < 0.5
-        targets = log.planned_feet[swing][:, 0]
+        targets = log.planned_feet[swing]  # (K, 3)
         planned_edge = float(np.min(terrain.box_outline_distance(boxes, targets[:, :2]))) \
             if targets.size else np.inf
         hind_x = float(log.foot_positions[-1, 2:, 0].max())
