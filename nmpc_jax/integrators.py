@@ -123,15 +123,9 @@ def implicit_midpoint_jacobians(
     return z, ab[:, : x.shape[0]], ab[:, x.shape[0]:]
 
 
-def discretize_with_jacobians(
-    g: RHS,
-    x: Array,
-    u: Array,
-    args,
-    dt: Array,
-    integrator: Integrator = Integrator.IMPLICIT_MIDPOINT,
-    newton_iterations: int = 4,
-) -> tuple[Array, Array, Array]:
+def discretize_with_jacobians(g: RHS, x: Array, u: Array, args, dt: Array,
+                              integrator: Integrator = Integrator.IMPLICIT_MIDPOINT,
+                              newton_iterations: int = 4) -> tuple[Array, Array, Array]:
     """(x_next, A, B) = the step of ``discretize`` and its derivatives wrt x and u."""
     integrator = Integrator(integrator)
     if integrator is Integrator.IMPLICIT_MIDPOINT:

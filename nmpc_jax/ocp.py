@@ -194,6 +194,11 @@ def constraint_matrices(stage: StageData) -> tuple[Array, Array]:
     return g_mat, h.reshape(-1)
 
 
+def _discrete(method, x, u, model: ModelData, stage: StageData, integrator, newton_iterations):
+    args = (stage.foot_positions, stage.contact_flags, model.stage_params())
+    return method(srbd_dynamics, x, u, args, model.dt, integrator, newton_iterations)
+
+
 def step(
     x: Array,
     u: Array,
@@ -203,35 +208,15 @@ def step(
     newton_iterations: int = 4,
 ) -> Array:
     """x_{k+1} = f(x_k, u_k, a_k), eq. (6), with the stage's model data and parameters a_k."""
-    return discretize(
-        srbd_dynamics,
-        x,
-        u,
-        (stage.foot_positions, stage.contact_flags, model.stage_params()),
-        model.dt,
-        integrator,
-        newton_iterations,
-    )
+    return _discrete(discretize, x, u, model, stage, integrator, newton_iterations)
 
 
-def step_jacobians(
-    x: Array,
-    u: Array,
-    model: ModelData,
-    stage: StageData,
-    integrator: Integrator = Integrator.IMPLICIT_MIDPOINT,
-    newton_iterations: int = 4,
-) -> tuple[Array, Array, Array]:
+def step_jacobians(x: Array, u: Array, model: ModelData, stage: StageData,
+                   integrator: Integrator = Integrator.IMPLICIT_MIDPOINT,
+                   newton_iterations: int = 4) -> tuple[Array, Array, Array]:
     """(x_{k+1}, A_k, B_k): ``step`` and its Jacobians wrt x_k and u_k."""
-    return discretize_with_jacobians(
-        srbd_dynamics,
-        x,
-        u,
-        (stage.foot_positions, stage.contact_flags, model.stage_params()),
-        model.dt,
-        integrator,
-        newton_iterations,
-    )
+    return _discrete(discretize_with_jacobians, x, u, model, stage, integrator,
+                     newton_iterations)
 
 
 def stage_slices(ocp: OCPData) -> tuple[ModelData, Weights, StageData]:
