@@ -317,16 +317,20 @@ def test_late_swing_keeps_its_locked_foothold(setup):
     hm, model, x, feet = setup
     hm = terrain.add_boxes(hm, terrain.pallet_boxes(lengths=[1.0], heights=[0.15], gaps=[],
                                                     start=0.0, width=3.0))
-    rng = np.random.default_rng(5)
-    locked = np.concatenate([np.asarray(feet)[:, :2] + rng.uniform(-0.1, 0.1, (4, 2)),
-                             np.full((4, 1), 9.0)], axis=1)
     walk = gait.walk()
     params = generator_params(walk)
     command = make_command((0.1, 0.0), 0.0)
     swing = 0.15  # of the cycle: duty factor 0.85
-    for progress, held in ((0.3, False), (0.6, True)):
+    rng = np.random.default_rng(5)
+    # (progress, shift of the locked point from the new one [m], held?): a jump of more than
+    # foothold_lock_distance (4 cm) late in the swing is refused, a smaller change taken.
+    for progress, shift, held in ((0.3, (0.09, 0.05), False), (0.6, (0.09, 0.05), True),
+                                  (0.6, (0.02, -0.015), False)):
         state = gait.initial_state(0.05 + progress * swing)  # LF (offset 0.05) in swing
         free, _ = generate_jit(x, feet, command, state, hm, model, params, horizon=N)
+        locked = np.concatenate([np.asarray(free.foot_positions[0, :, :2])
+                                 + rng.uniform(-0.01, 0.01, (4, 2)), np.full((4, 1), 9.0)], 1)
+        locked[0, :2] = np.asarray(free.foot_positions[0, 0, :2]) + np.asarray(shift)
         kept, _ = generate_jit(x, feet, command, state, hm, model, params, horizon=N,
                                locked_footholds=jnp.asarray(locked))
         flags = np.asarray(free.contact_flags)
@@ -340,6 +344,7 @@ def test_late_swing_keeps_its_locked_foothold(setup):
             z = terrain.height(hm, jnp.asarray(locked[:1, :2]))[0]
             np.testing.assert_allclose(kept.foot_positions[current, 0, 2], z)
             assert abs(float(z) - 0.15) < 1e-12 or abs(float(z)) < 1e-12
+            assert float(kept.contact_normals[0, 0, 2]) > 0.99  # off the pallet's edges
             np.testing.assert_allclose(kept.contact_normals[current, 0],
                                        np.broadcast_to(terrain.normal(
                                            hm, jnp.asarray(locked[:1, :2]))[0], (current.sum(), 3)))
@@ -362,3 +367,5 @@ def test_late_swing_keeps_its_locked_foothold(setup):
                  locked_footholds=jnp.zeros((4, 2)))
     with pytest.raises(ValueError, match="foothold_lock"):
         generator_params(foothold_lock=-0.5)
+    with pytest.raises(ValueError, match="foothold_lock_distance"):
+        generator_params(foothold_lock_distance=-0.01)

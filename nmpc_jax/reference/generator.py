@@ -88,9 +88,13 @@ from nmpc_jax.types import NUM_FEET, NX, Array, ModelData, StageData
 DEFAULT_DISTURBANCE_GAIN = 0.0
 PUSH_DISTURBANCE_GAIN = 0.5
 DEFAULT_DISTURBANCE_LIMIT = 400.0
-# Touchdown points are held from half of a swing on (``_foothold_lock``; not in the paper): at
-# 0.1 m/s the hip moves 1.5 cm in the last half of a 0.3 s swing.
+# Touchdown points are held from half of a swing on against jumps of more than 4 cm
+# (``_foothold_lock``; not in the paper): the adaptation's jumps across an edge's unsafe band
+# are about 10 cm, while (13) follows the hip by v T_s per tick (1.2 cm at 0.3 m/s), which a
+# late swing still takes (holding every point made 3 of 20 rough-terrain crawls at 0.3 m/s
+# fall).
 DEFAULT_FOOTHOLD_LOCK = 0.5
+DEFAULT_FOOTHOLD_LOCK_DISTANCE = 0.04
 
 
 class Command(NamedTuple):
@@ -128,6 +132,9 @@ class GeneratorParams(NamedTuple):
     foothold_lock:        fraction of a swing after which its touchdown point is
                           held (``generate``'s ``locked_footholds``); >= 1: never
                           (the paper's continuous update)                          ()
+    foothold_lock_distance: a held point is replaced by a new one closer than this
+                          (which follows the hip) but not by a farther one (a jump
+                          of the adaptation) [m]                                   ()
     """
 
     gait: GaitParams
@@ -144,6 +151,7 @@ class GeneratorParams(NamedTuple):
     disturbance_gain: Array
     disturbance_limit: Array
     foothold_lock: Array
+    foothold_lock_distance: Array
 
 
 def make_command(velocity=(0.0, 0.0), yaw_rate=0.0, dtype=jnp.float64) -> Command:
@@ -167,6 +175,7 @@ def generator_params(
     disturbance_gain=DEFAULT_DISTURBANCE_GAIN,
     disturbance_limit=DEFAULT_DISTURBANCE_LIMIT,
     foothold_lock=DEFAULT_FOOTHOLD_LOCK,
+    foothold_lock_distance=DEFAULT_FOOTHOLD_LOCK_DISTANCE,
     dtype=jnp.float64,
 ) -> GeneratorParams:
     """GeneratorParams with the paper's defaults (walk gait, mu = 0.7, 0 <= f_z <= 500 N,
@@ -196,6 +205,7 @@ def generator_params(
         disturbance_gain=jnp.asarray(disturbance_gain, dtype),
         disturbance_limit=jnp.asarray(disturbance_limit, dtype),
         foothold_lock=jnp.asarray(foothold_lock, dtype),
+        foothold_lock_distance=jnp.asarray(foothold_lock_distance, dtype),
     )
     validate_params(params)
     return params
@@ -225,6 +235,7 @@ def validate_params(params: GeneratorParams) -> None:
         "disturbance_gain": (params.disturbance_gain, ()),
         "disturbance_limit": (params.disturbance_limit, ()),
         "foothold_lock": (params.foothold_lock, ()),
+        "foothold_lock_distance": (params.foothold_lock_distance, ()),
     }
     for name, (value, shape) in shapes.items():
         if np.shape(value) != shape:
@@ -239,6 +250,8 @@ def validate_params(params: GeneratorParams) -> None:
         ("disturbance_gain", params.disturbance_gain, lambda v: (v >= 0) & (v <= 1), "in [0, 1]"),
         ("disturbance_limit", params.disturbance_limit, lambda v: v >= 0, "non-negative (N)"),
         ("foothold_lock", params.foothold_lock, lambda v: v >= 0, "non-negative"),
+        ("foothold_lock_distance", params.foothold_lock_distance, lambda v: v >= 0,
+         "non-negative (m)"),
     )
     for name, value, predicate, what in checks:
         if _is_concrete(value):
@@ -403,7 +416,8 @@ def _foothold_lock(locked_footholds, gait_state: GaitState, params: GeneratorPar
     (13) brings near an edge to the nearest safe cell, so as the hip advances the point jumps
     across the unsafe band (10 cm for a 5 cm margin).  Late in a swing the foot cannot follow:
     in Fig. 9 a front foot descending onto a pallet had its target jump 14 cm beyond the edge
-    at 87 % of the swing, was pulled down short of the edge and landed on it."""
+    at 87 % of the swing, was pulled down short of the edge and landed on it.  Points that
+    stay within ``foothold_lock_distance`` of the held one (the hip moving on) are taken."""
     if locked_footholds is None:
         return {}
     if np.shape(locked_footholds) != (NUM_FEET, 3):
@@ -413,7 +427,8 @@ def _foothold_lock(locked_footholds, gait_state: GaitState, params: GeneratorPar
     progress = gait_lib.leg_phase(gait_state.phase, gait) * gait.cycle_time / jnp.maximum(
         gait_lib.swing_duration(gait), 1e-9)
     return dict(locked_xy=jnp.asarray(locked_footholds)[:, 0:2],
-                lock=progress >= params.foothold_lock)
+                lock=progress >= params.foothold_lock,
+                lock_distance=params.foothold_lock_distance)
 
 
 def update_disturbance(

@@ -196,12 +196,15 @@ def plan_footholds(
     correction_xy: Array | None = None,
     locked_xy: Array | None = None,
     lock: Array | None = None,
+    lock_distance: Array | float = 0.0,
     search_radius: int = DEFAULT_SEARCH_RADIUS,
 ) -> Footholds:
     """Footholds of every stage: (13) at every possible touchdown sample, plus
     ``correction_xy``, adapted to the terrain, then held as in (12).  A leg with ``lock`` set
     that is in swing at stage 0 keeps ``locked_xy`` as the touchdown point of that swing (the
-    swing in progress; its later swings are planned as usual).
+    swing in progress; its later swings are planned as usual) where the new point would be
+    more than ``lock_distance`` from it (a jump of the adaptation; closer points, which follow
+    the hip, are taken).
 
     x_ref:          reference states; uses p_c x-y, v_c x-y and yaw       (N + 1, 12)
     contact_flags:  delta                                                 (N, 4)
@@ -213,7 +216,8 @@ def plan_footholds(
     correction_xy:  optional world x-y shift of every touchdown point, e.g. the velocity
                     feedback of ``generator`` (capture-point step adjustment)  (2,)
     locked_xy:      optional touchdown points of the swings in progress, world x-y (4, 2)
-    lock:           which legs keep them (bool (4,); needed with ``locked_xy``)
+    lock:           which legs may keep them (bool (4,); needed with ``locked_xy``)
+    lock_distance:  how far the new point must be from the locked one to be refused [m] ()
     returns         Footholds (N, 4, ...); feet in a stance phase that is already in progress
                     keep their measured position, with the terrain normal below them and
                     ``safe = True``
@@ -245,8 +249,11 @@ def plan_footholds(
                              f"{np.shape(locked_xy)} and {np.shape(lock)}.")
         locked_xy = jnp.asarray(locked_xy, nominal.dtype)
         # Sample of the touchdown that ends the swing in progress (index of a swing stage 0).
-        current = (jnp.arange(n + 1)[:, None] == index[0][None, :]) & (
-            jnp.asarray(lock) & (contact_flags[0] < 0.5))[None, :]
+        first = index[0]
+        new_xy = planned.positions[first, jnp.arange(NUM_FEET), 0:2]
+        jump = jnp.linalg.norm(new_xy - locked_xy, axis=-1) > lock_distance
+        current = (jnp.arange(n + 1)[:, None] == first[None, :]) & (
+            jnp.asarray(lock) & jump & (contact_flags[0] < 0.5))[None, :]
         held = Footholds(
             positions=jnp.concatenate(
                 [locked_xy, terrain.height(heightmap, locked_xy)[:, None]], axis=-1),
