@@ -21,6 +21,8 @@ seeds, CoM and terrain height along x, distance per seed (success coloured).
 
     python sims/rough_terrain.py --out outputs                       # 20 seeds, 0.3 m/s, 10 s
     python sims/rough_terrain.py --seeds 3 --seconds 2 --out outputs  # short (CI, slow test)
+
+``realtime``: the real-time budget of the first seed (``sim.budget.replay_timing``).
 """
 
 from __future__ import annotations
@@ -46,7 +48,7 @@ import numpy as np  # noqa: E402
 from nmpc_jax import model, render, terrain  # noqa: E402
 from nmpc_jax.reference import gait as gait_lib  # noqa: E402
 from nmpc_jax.robot import LEG_NAMES  # noqa: E402
-from nmpc_jax.sim import metrics, rollout  # noqa: E402
+from nmpc_jax.sim import budget, metrics, rollout  # noqa: E402
 from nmpc_jax.sweep import report  # noqa: E402
 
 GAITS = {"crawl": gait_lib.walk, "trot": gait_lib.trot}
@@ -94,6 +96,9 @@ def main(argv=None) -> dict:
                         help="success needs this fraction of the commanded distance")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("outputs"))
     parser.add_argument("--video", type=pathlib.Path, default=None, help=render.VIDEO_HELP)
+    parser.add_argument("--timing-ticks", type=int, default=100,
+                        help="ticks of the first seed replayed for the real-time budget "
+                             "(sim.budget; 0: none)")
     args = parser.parse_args(argv)
     if args.seeds < 1 or args.seconds <= 1.0 or args.vx <= 0:
         parser.error("need --seeds >= 1, --seconds > 1 and --vx > 0")
@@ -107,7 +112,8 @@ def main(argv=None) -> dict:
         rough_correlation=args.correlation, height_limits=(-args.limit, args.limit))
     grid = options.grid()
     m = model.terrain_scene(0, grid)
-    run = rollout.make_rollout(m, rollout.SimConfig(ticks=ticks, log_every=5))
+    config = rollout.SimConfig(ticks=ticks, log_every=5)
+    run = rollout.make_rollout(m, config)
     gait = GAITS[args.gait]() if args.cycle_time is None else GAITS[args.gait](args.cycle_time)
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     samples = [terrain.generate("rough", s, options) for s in seeds]
@@ -186,6 +192,11 @@ def main(argv=None) -> dict:
                    "device": str(jax.devices()[0])},
     }
 
+    if args.timing_ticks > 0:  # the first seed's controller: its own map of the terrain
+        result["realtime"] = budget.replay_timing(
+            m, config, trials[0], controller._replace(heightmap=jax.tree.map(
+                lambda a: a[0], maps)), jax.tree.map(lambda a: a[0], logs),
+            ticks=args.timing_ticks)
     args.out.mkdir(parents=True, exist_ok=True)
     fig = plt.figure(figsize=(12, 11))
     ax_map = fig.add_subplot(3, 1, 1)

@@ -21,7 +21,7 @@ def test_rough_terrain_short(tmp_path):
     # Three seeds, 2.4 s at 0.3 m/s: the robot reaches the rough part (it starts 0.5 m ahead,
     # behind a 0.4 m ramp) and keeps walking on it.
     result = _script("rough_terrain").main(["--seeds", "3", "--seconds", "2.4",
-                                            "--out", str(tmp_path)])
+                                            "--timing-ticks", "10", "--out", str(tmp_path)])
     saved = json.loads((tmp_path / "rough_terrain.json").read_text())
     assert saved["success"] == result["success"]
     assert (tmp_path / "rough_terrain.png").stat().st_size > 20_000
@@ -39,3 +39,6 @@ def test_rough_terrain_short(tmp_path):
     s = result["success"]
     assert s["n"] == 3 and s["ci95"][0] <= s["rate"] <= s["ci95"][1]
     assert np.isclose(result["scenario"]["commanded_distance_m"], 0.3 * (2.4 - 0.2))
+    # The real-time replay reproduces the first seed's plans (its own map, held footholds).
+    assert result["realtime"]["ticks_timed"] == 10
+    assert result["realtime"]["max_u0_deviation_N"] < 1e-6
