@@ -108,11 +108,13 @@ def _cost(compiled, robots: int) -> dict:
             "bytes_per_robot": None if nbytes is None else float(nbytes) / robots}
 
 
-def qp_iteration_work(N: int, itemsize: int, nx: int = NX, nu: int = NU, nc: int = NC) -> dict:
+def qp_iteration_work(N: int, itemsize: int, nx: int = NX, nu: int = NU, nc: int = NC,
+                      state_constraints: bool = True) -> dict:
     """Hand count of one IPM iteration as ``qp.ipm`` computes it (leading terms; products
     2 m n k, Cholesky and triangular inverse n^3 / 3 each).
 
-    FLOPs: the condensed Hessian H + G^T Sigma G, the factorisation (P M, M^T P M, Cholesky of
+    FLOPs: the condensed Hessian H + G^T Sigma G (D^T Sigma D on the input block only with
+    ``state_constraints=False``, ``IPMOptions``), the factorisation (P M, M^T P M, Cholesky of
     Z_uu, L^{-1}, Y, Y^T Y, gains), two backward vector passes, two forward passes and the
     residuals / costates of the new iterate.  Bytes: the least traffic of those sweeps when
     nothing stays on chip between them: H, G, M read to build and factor Z; the factor (P, L^{-1},
@@ -120,7 +122,8 @@ def qp_iteration_work(N: int, itemsize: int, nx: int = NX, nu: int = NU, nc: int
     stage vectors of the iterate and residuals read or written per sweep.
     """
     n = nx + nu
-    factor_flops = (2 * nc * n * n + 2 * nx * nx * n + 2 * n * nx * n + 2 * nu**3 / 3
+    barrier = 2 * nc * n * n if state_constraints else 2 * nc * nu * nu
+    factor_flops = (barrier + 2 * nx * nx * n + 2 * n * nx * n + 2 * nu**3 / 3
                     + 3 * 2 * nu * nu * (nx + 1))
     vector_pass = 2 * nx * nx + 2 * n * nx + 2 * nu * nu * 2 + 2 * nx * nu
     forward_pass = 2 * nu * nx + 2 * nx * n + 2 * nc * n
@@ -176,7 +179,8 @@ def run(config: FloorConfig, progress: bool = True) -> dict:
     itemsize = jnp.dtype(dtype).itemsize
     prep_min = {"flops_per_robot": prep_cost["flops_per_robot"],
                 "bytes_per_robot": prepare_minimal_bytes(config.N, itemsize)}
-    iteration_work = qp_iteration_work(config.N, itemsize)
+    iteration_work = qp_iteration_work(config.N, itemsize,
+                                       state_constraints=options.qp.state_constraints)
 
     prep_b = jax.jit(jax.vmap(functools.partial(rti.prepare, options=options),
                               in_axes=(in_ocp, 0)))
