@@ -111,7 +111,6 @@ def analyse(args, log, controller, after, update_time, foot_radius):
     planned = planned_front_footholds(log)
     after_update = [(tt, leg, p) for tt, leg, p in planned if tt >= update_time]
     before_update = [(tt, leg, p) for tt, leg, p in planned if tt < update_time]
-    edges = np.array([rear, front])
 
     def edge_distance(p):  # to the pallet's outline (front, rear or side edge)
         return float(terrain.box_outline_distance(after, p[:2]))

@@ -50,6 +50,7 @@ def test_chimney_short(tmp_path):
     result = _script("chimney").main(["--seconds", "8", "--speed", "0.08", "--no-timing",
                                       "--out", str(tmp_path)])
     on = result["trials"]["robustness_on"]
+    assert not on["fell"] and on["lf_samples_on_wall"] > 0
     assert result["checks"]["enters_without_fall_with_robustness"]
     assert result["checks"]["lf_inside_cone_planned"] and result["checks"]["lf_inside_cone_wbc"]
     assert (tmp_path / "chimney_grf.png").exists()
