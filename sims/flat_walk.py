@@ -33,7 +33,7 @@ import numpy as np  # noqa: E402
 from nmpc_jax import model, render  # noqa: E402
 from nmpc_jax.reference import gait as gait_lib  # noqa: E402
 from nmpc_jax.robot import LEG_NAMES  # noqa: E402
-from nmpc_jax.sim import rollout  # noqa: E402
+from nmpc_jax.sim import budget, rollout  # noqa: E402
 
 GAITS = {"crawl": gait_lib.walk, "trot": gait_lib.trot, "stand": gait_lib.stand}
 
@@ -56,13 +56,16 @@ def main(argv=None) -> dict:
     parser.add_argument("--tag", default="", help="suffix of the output file names")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("outputs"))
     parser.add_argument("--video", type=pathlib.Path, default=None, help=render.VIDEO_HELP)
+    parser.add_argument("--timing-ticks", type=int, default=100,
+                        help="ticks replayed for the real-time budget (sim.budget; 0: none)")
     args = parser.parse_args(argv)
     if args.seconds <= args.settle:
         parser.error("--seconds must exceed --settle")
 
     m = model.load_model("flat")
     ticks = int(round(args.seconds / 0.04))
-    run = jax.jit(rollout.make_rollout(m, rollout.SimConfig(ticks=ticks, log_every=1)))
+    config = rollout.SimConfig(ticks=ticks, log_every=1)
+    run = jax.jit(rollout.make_rollout(m, config))
     controller = rollout.default_controller(m, GAITS[args.gait]())
     force_weight = controller.weights.force
     controller = controller._replace(weights=controller.weights._replace(
@@ -116,6 +119,9 @@ def main(argv=None) -> dict:
                    "simulated_s_per_wall_s": args.seconds / run_s,
                    "device": str(jax.devices()[0])},
     }
+    if args.timing_ticks > 0:
+        result["realtime"] = budget.replay_timing(m, config, trial, controller, log,
+                                                  ticks=args.timing_ticks)
 
     args.out.mkdir(parents=True, exist_ok=True)
     fig, axes = plt.subplots(3, 2, figsize=(13, 10), sharex=True)

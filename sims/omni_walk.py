@@ -39,7 +39,7 @@ import numpy as np  # noqa: E402
 from nmpc_jax import model, render  # noqa: E402
 from nmpc_jax.reference import gait as gait_lib  # noqa: E402
 from nmpc_jax.robot import LEG_NAMES  # noqa: E402
-from nmpc_jax.sim import metrics, rollout  # noqa: E402
+from nmpc_jax.sim import budget, metrics, rollout  # noqa: E402
 
 START_DELAY = 0.2
 
@@ -89,6 +89,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--w", type=float, default=0.15, help="turning rate [rad/s]")
     parser.add_argument("--segment", type=float, default=4.0, help="segment length [s]")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("outputs"))
+    parser.add_argument("--timing-ticks", type=int, default=100,
+                        help="ticks replayed for the real-time budget (sim.budget; 0: none)")
     parser.add_argument("--video", type=pathlib.Path, default=None, help=render.VIDEO_HELP)
     args = parser.parse_args(argv)
     if args.segment < 1.5:
@@ -97,7 +99,8 @@ def main(argv=None) -> dict:
     seconds = START_DELAY + len(segments) * args.segment
     m = model.load_model("flat")
     ticks = int(np.ceil(seconds / 0.04))
-    run = jax.jit(rollout.make_rollout(m, rollout.SimConfig(ticks=ticks, log_every=1)))
+    config = rollout.SimConfig(ticks=ticks, log_every=1)
+    run = jax.jit(rollout.make_rollout(m, config))
     controller = rollout.default_controller(m, gait_lib.walk())
     trial = rollout.make_trial(
         [(0.0, 0.0, 0.0)] + [c for _, c in segments],
@@ -128,6 +131,9 @@ def main(argv=None) -> dict:
                    "device": str(jax.devices()[0])},
     }
 
+    if args.timing_ticks > 0:
+        result["realtime"] = budget.replay_timing(m, config, trial, controller, log,
+                                                  ticks=args.timing_ticks)
     args.out.mkdir(parents=True, exist_ok=True)
     t = np.asarray(log.time)
     state, planned = np.asarray(log.state), np.asarray(log.planned_state)

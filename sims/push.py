@@ -53,7 +53,7 @@ import numpy as np  # noqa: E402
 from nmpc_jax import model, render  # noqa: E402
 from nmpc_jax.reference import gait as gait_lib  # noqa: E402
 from nmpc_jax.reference import generator  # noqa: E402
-from nmpc_jax.sim import rollout  # noqa: E402
+from nmpc_jax.sim import budget, rollout  # noqa: E402
 
 R_Z_SCALE = 0.01  # Fig. 12: "penalized relatively more (100 times)"
 STYLE = {  # the paper's colours: red = Table 2 weights, blue = R_z / 100
@@ -128,6 +128,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--no-baseline", action="store_true",
                         help="skip the paper's NMPC without the external-force estimate")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("outputs"))
+    parser.add_argument("--timing-ticks", type=int, default=100,
+                        help="ticks replayed for the real-time budget (sim.budget; 0: none)")
     parser.add_argument("--video", type=pathlib.Path, default=None, help=render.VIDEO_HELP)
     args = parser.parse_args(argv)
     extra = [100.0] if args.extra_force == [] else list(args.extra_force or [])
@@ -135,7 +137,8 @@ def main(argv=None) -> dict:
 
     m = model.load_model("flat")
     ticks = int(round(args.seconds / 0.04))
-    run = rollout.make_rollout(m, rollout.SimConfig(ticks=ticks, log_every=1))
+    config = rollout.SimConfig(ticks=ticks, log_every=1)
+    run = rollout.make_rollout(m, config)
     ctrls = controllers(m, not args.no_baseline)
     cases = [(name, ctrl, f) for f in forces for name, ctrl in ctrls.items()]
     trials = [rollout.make_trial(((0.0, 0.0, 0.0), (args.vx, 0.0, 0.0)), command_times=(0.0, 0.2),
@@ -173,6 +176,10 @@ def main(argv=None) -> dict:
                    "device": str(jax.devices()[0])},
     }
 
+    if args.timing_ticks > 0:  # the first case (Table 2 weights, the first force)
+        result["realtime"] = budget.replay_timing(
+            m, config, trials[0], cases[0][1], jax.tree.map(lambda a: a[0], logs),
+            ticks=args.timing_ticks)
     args.out.mkdir(parents=True, exist_ok=True)
     fig, axes = plt.subplots(len(forces), 3, figsize=(17, 3.8 * len(forces)), squeeze=False)
     for row, f in enumerate(forces):

@@ -28,12 +28,14 @@ def test_push_short(tmp_path):
                                    "--out", str(tmp_path)])
     assert result["checks"] == {"paper_weights_keep_walking": True,
                                 "rz_over_100_has_smaller_margin": True}
+    assert result["realtime"]["max_u0_deviation_N"] < 1e-6  # the replay is the logged loop
 
 
 @pytest.mark.slow
 def test_omni_walk_short(tmp_path):
     result = _script("omni_walk").main(["--segment", "1.5", "--out", str(tmp_path)])
     assert result["checks"]["no_fall"] and result["checks"]["actual_follows_planned"]
+    assert result["realtime"]["max_u0_deviation_N"] < 1e-6  # the replay is the logged loop
 
 
 @pytest.mark.slow
