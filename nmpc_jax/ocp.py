@@ -37,6 +37,7 @@ from nmpc_jax.integrators import Integrator, discretize, discretize_with_jacobia
 from nmpc_jax.robot import hyq_params
 from nmpc_jax.rotations import contact_frame, rotation_matrix
 from nmpc_jax.types import (
+    NU,
     NUM_FEET,
     NX,
     Array,
@@ -152,25 +153,39 @@ def hip_to_foot(x: Array, foot_positions: Array, hip_offsets: Array) -> Array:
     return (foot_positions - x[0:3]) @ rotation_matrix(x[6:9]) - hip_offsets
 
 
-def stage_residual(x: Array, u: Array, model: ModelData, stage: StageData) -> Array:
-    """Stacked residual (48,) of one stage (a slice of ``stage_slices``): tracking x, tracking u,
-    mobility, robustness."""
+def stage_residual_parts(x: Array, u: Array, model: ModelData,
+                         stage: StageData) -> tuple[Array, Array]:
+    """The stage residual split by what it depends on: (r_x (24,), r_u (24,)) with r_x the
+    state tracking and the mobility (2c) (functions of x only) and r_u the force tracking and
+    the robustness (2d) (functions of u only).  The cost (2) is separable in x and u, so its
+    Gauss-Newton Hessian has no cross term (S = 0)."""
     frames = contact_frame(stage.contact_normals)
     forces_contact = jnp.einsum("fji,fj->fi", frames, u.reshape(NUM_FEET, 3))
     mobility = hip_to_foot(x, stage.foot_positions, model.hip_offsets) - stage.hip_to_foot_ref
-    return jnp.concatenate(
-        [x - stage.x_ref, u - stage.u_ref, mobility.reshape(-1), forces_contact.reshape(-1)]
-    )
+    return (jnp.concatenate([x - stage.x_ref, mobility.reshape(-1)]),
+            jnp.concatenate([u - stage.u_ref, forces_contact.reshape(-1)]))
+
+
+def stage_residual_weight_parts(weights: Weights, stage: StageData) -> tuple[Array, Array]:
+    """Weights (24,), (24,) matching ``stage_residual_parts``; delta_i gates the mobility of
+    leg i (2c)."""
+    leg_gate = jnp.repeat(stage.contact_flags, 3)
+    force = weights.force + (1.0 - leg_gate) * SWING_FORCE_WEIGHT
+    return (jnp.concatenate([weights.state, weights.mobility * leg_gate]),
+            jnp.concatenate([force, weights.rho * weights.robustness]))
+
+
+def stage_residual(x: Array, u: Array, model: ModelData, stage: StageData) -> Array:
+    """Stacked residual (48,) of one stage (a slice of ``stage_slices``): tracking x, tracking u,
+    mobility, robustness."""
+    r_x, r_u = stage_residual_parts(x, u, model, stage)
+    return jnp.concatenate([r_x[:NX], r_u[:NU], r_x[NX:], r_u[NU:]])
 
 
 def stage_residual_weights(weights: Weights, stage: StageData) -> Array:
     """Weights (48,) matching ``stage_residual``; delta_i gates the mobility of leg i (2c)."""
-    leg_gate = jnp.repeat(stage.contact_flags, 3)
-    force = weights.force + (1.0 - leg_gate) * SWING_FORCE_WEIGHT
-    return jnp.concatenate(
-        [weights.state, force, weights.mobility * leg_gate,
-         weights.rho * weights.robustness]
-    )
+    w_x, w_u = stage_residual_weight_parts(weights, stage)
+    return jnp.concatenate([w_x[:NX], w_u[:NU], w_x[NX:], w_u[NU:]])
 
 
 def constraint_matrices(stage: StageData) -> tuple[Array, Array]:
@@ -300,6 +315,8 @@ __all__ = [
     "objective",
     "rollout",
     "stage_residual",
+    "stage_residual_parts",
+    "stage_residual_weight_parts",
     "stage_residual_weights",
     "stage_slices",
     "step",

@@ -124,18 +124,25 @@ def linearize(ocp: OCPData, guess: Trajectory, options: RTIOptions = RTIOptions(
     def one_stage(x, u, x_next, m, w, s):
         # Each function returns its value as auxiliary output, so the (implicit) step and the
         # residual are evaluated once, not once more beside their Jacobians.
-        def res(x_, u_):
-            r_ = ocp_lib.stage_residual(x_, u_, m, s)
+        # The cost is separable (``ocp.stage_residual_parts``): r_x depends on x only, r_u on
+        # u only, so each part is differentiated in its own variable and S = 0.
+        def res_x(x_):
+            r_ = ocp_lib.stage_residual_parts(x_, u, m, s)[0]
+            return r_, r_
+
+        def res_u(u_):
+            r_ = ocp_lib.stage_residual_parts(x, u_, m, s)[1]
             return r_, r_
 
         x_plus, a_mat, b_mat = ocp_lib.step_jacobians(x, u, m, s, options.integrator,
                                                       options.newton_iterations)
-        (jx, ju), r = jax.jacfwd(res, argnums=(0, 1), has_aux=True)(x, u)
-        wr = ocp_lib.stage_residual_weights(w, s)
-        wjx, wju = 2.0 * wr[:, None] * jx, 2.0 * wr[:, None] * ju
+        jx, r_x = jax.jacfwd(res_x, has_aux=True)(x)
+        ju, r_u = jax.jacfwd(res_u, has_aux=True)(u)
+        w_x, w_u = ocp_lib.stage_residual_weight_parts(w, s)
         g_mat, h = ocp_lib.constraint_matrices(s)
         return (
-            jx.T @ wjx, ju.T @ wjx, ju.T @ wju, 2.0 * jx.T @ (wr * r), 2.0 * ju.T @ (wr * r),
+            2.0 * jx.T @ (w_x[:, None] * jx), jnp.zeros((NU, NX), x.dtype),
+            2.0 * ju.T @ (w_u[:, None] * ju), 2.0 * jx.T @ (w_x * r_x), 2.0 * ju.T @ (w_u * r_u),
             a_mat, b_mat, x_plus - x_next, g_mat, g_mat @ u + h,
         )
 
