@@ -334,7 +334,7 @@ def swing_apex_height(lift_off: Array, touch_down: Array, points: Array, mask: A
     inside = mask & (u > 0.0) & (u < 1.0)
     need = clearance + jnp.maximum(local[:, 2] + foot_radius, 0.0) / jnp.maximum(s, 1e-3)
     need = jnp.max(jnp.where(inside, need, 0.0))
-    return jnp.clip(jnp.maximum(height, need), height, jnp.maximum(height, height_max))
+    return jnp.clip(need, height, jnp.maximum(height, height_max))
 
 
 def foot_references(

@@ -159,12 +159,8 @@ def run_cases(args, seconds):
 
 
 def summarize_case(log, hm, mu):
-    euler = np.asarray(model.matrix_to_euler(model.quaternion_to_matrix(
-        jnp.asarray(log.qpos_base[:, 3:7]))))
+    euler, clearance, fell = rollout.fall_over_terrain(log, hm)
     state = np.asarray(log.state)
-    ground = np.asarray(terrain.height(hm, jnp.asarray(state[:, 0:2])))
-    clearance = np.asarray(log.qpos_base[:, 2]) - ground
-    fell = np.asarray(metrics.fallen(jnp.asarray(clearance), jnp.asarray(euler)))
     t = np.asarray(log.time)
     until = t[np.argmax(fell)] if fell.any() else np.inf  # ratios and slip before a fall
     forces = lf_forces(log, hm, mu, until=until)

@@ -56,8 +56,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--tag", default="", help="suffix of the output file names")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("outputs"))
     parser.add_argument("--video", type=pathlib.Path, default=None, help=render.VIDEO_HELP)
-    parser.add_argument("--timing-ticks", type=int, default=100,
-                        help="ticks replayed for the real-time budget (sim.budget; 0: none)")
+    budget.add_timing_argument(parser, 100)
     args = parser.parse_args(argv)
     if args.seconds <= args.settle:
         parser.error("--seconds must exceed --settle")

@@ -45,7 +45,7 @@ from nmpc_jax import model, terrain  # noqa: E402
 from nmpc_jax.reference import gait as gait_lib  # noqa: E402
 from nmpc_jax.reference import stepping  # noqa: E402
 from nmpc_jax.robot import LEG_NAMES  # noqa: E402
-from nmpc_jax.sim import budget, metrics, rollout  # noqa: E402
+from nmpc_jax.sim import budget, rollout  # noqa: E402
 
 FRONT = (0, 1)  # LF, RF
 EDGE_CHECK = 0.045  # the foothold margin less the edge field's interpolation tolerance [m]
@@ -95,13 +95,8 @@ def planned_front_footholds(log):
 
 
 def analyse(args, log, controller, after, update_time, foot_radius):
-    euler = np.asarray(model.matrix_to_euler(model.quaternion_to_matrix(
-        jnp.asarray(log.qpos_base[:, 3:7]))))
     t = np.asarray(log.time)
-    hm_after = controller.map_update.heightmap
-    ground = np.asarray(terrain.height(hm_after, jnp.asarray(log.state[:, 0:2])))
-    fell = np.asarray(metrics.fallen(jnp.asarray(np.asarray(log.qpos_base[:, 2]) - ground),
-                                     jnp.asarray(euler)))
+    euler, _, fell = rollout.fall_over_terrain(log, controller.map_update.heightmap)
     rear, front = float(after.center[0] - 0.5 * after.size[0]), float(
         after.center[0] + 0.5 * after.size[0])
     on_top = lambda p: p[2] > args.height - 0.02  # noqa: E731

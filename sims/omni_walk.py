@@ -89,8 +89,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--w", type=float, default=0.15, help="turning rate [rad/s]")
     parser.add_argument("--segment", type=float, default=4.0, help="segment length [s]")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("outputs"))
-    parser.add_argument("--timing-ticks", type=int, default=100,
-                        help="ticks replayed for the real-time budget (sim.budget; 0: none)")
+    budget.add_timing_argument(parser, 100)
     parser.add_argument("--video", type=pathlib.Path, default=None, help=render.VIDEO_HELP)
     args = parser.parse_args(argv)
     if args.segment < 1.5:

@@ -45,7 +45,7 @@ import numpy as np  # noqa: E402
 from nmpc_jax import model, render, terrain  # noqa: E402
 from nmpc_jax.reference import gait as gait_lib  # noqa: E402
 from nmpc_jax.robot import LEG_NAMES  # noqa: E402
-from nmpc_jax.sim import budget, metrics, rollout  # noqa: E402
+from nmpc_jax.sim import budget, rollout  # noqa: E402
 
 FIRST_PALLET = 0.7  # x of the first pallet's rear face [m]; the front feet start at 0.37 m
 PALLET_WIDTH = 1.6
@@ -92,9 +92,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("outputs"))
     parser.add_argument("--video", type=pathlib.Path, default=None, help=render.VIDEO_HELP)
-    parser.add_argument("--timing-ticks", type=int, default=250,
-                        help="ticks of the first trial replayed for the real-time budget "
-                             "(sim.budget; 0: none)")
+    budget.add_timing_argument(parser, 250, "the first trial")
     args = parser.parse_args(argv)
     if args.pallets < 1 or args.trials < 1 or min(args.speeds) <= 0:
         parser.error("--pallets and --trials must be positive, --speeds positive")
@@ -137,11 +135,7 @@ def main(argv=None) -> dict:
         log = jax.tree.map(lambda a: np.asarray(a[i]), logs)
         hm = controllers[i].heightmap
         state = log.state
-        ground_z = np.asarray(terrain.height(hm, jnp.asarray(state[:, 0:2])))
-        euler = np.asarray(model.matrix_to_euler(model.quaternion_to_matrix(
-            jnp.asarray(log.qpos_base[:, 3:7]))))
-        clearance = log.qpos_base[:, 2] - ground_z
-        fell = np.asarray(metrics.fallen(jnp.asarray(clearance), jnp.asarray(euler)))
+        euler, _, fell = rollout.fall_over_terrain(log, hm)
         edges = edges_x(boxes)
         tds = touchdowns(log)
         # Horizontal distance to the nearest pallet outline (front, rear or side edge).

@@ -128,8 +128,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--no-baseline", action="store_true",
                         help="skip the paper's NMPC without the external-force estimate")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("outputs"))
-    parser.add_argument("--timing-ticks", type=int, default=100,
-                        help="ticks replayed for the real-time budget (sim.budget; 0: none)")
+    budget.add_timing_argument(parser, 100, "the first case")
     parser.add_argument("--video", type=pathlib.Path, default=None, help=render.VIDEO_HELP)
     args = parser.parse_args(argv)
     extra = [100.0] if args.extra_force == [] else list(args.extra_force or [])

@@ -46,9 +46,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--mass-scale", type=float, default=1.0,
                         help="plant trunk mass / inertia over the MPC's (model uncertainty)")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("outputs"))
-    parser.add_argument("--timing-ticks", type=int, default=250,
-                        help="ticks of the 25 Hz run replayed for the real-time budget "
-                             "(sim.budget; 0: none)")
+    budget.add_timing_argument(parser, 250, "the 25 Hz run")
     args = parser.parse_args(argv)
     m = model.load_model("flat")
     ticks = int(round(args.seconds / 0.04))

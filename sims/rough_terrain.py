@@ -48,7 +48,7 @@ import numpy as np  # noqa: E402
 from nmpc_jax import model, render, terrain  # noqa: E402
 from nmpc_jax.reference import gait as gait_lib  # noqa: E402
 from nmpc_jax.robot import LEG_NAMES  # noqa: E402
-from nmpc_jax.sim import budget, metrics, rollout  # noqa: E402
+from nmpc_jax.sim import budget, rollout  # noqa: E402
 from nmpc_jax.sweep import report  # noqa: E402
 
 GAITS = {"crawl": gait_lib.walk, "trot": gait_lib.trot}
@@ -96,9 +96,7 @@ def main(argv=None) -> dict:
                         help="success needs this fraction of the commanded distance")
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("outputs"))
     parser.add_argument("--video", type=pathlib.Path, default=None, help=render.VIDEO_HELP)
-    parser.add_argument("--timing-ticks", type=int, default=100,
-                        help="ticks of the first seed replayed for the real-time budget "
-                             "(sim.budget; 0: none)")
+    budget.add_timing_argument(parser, 100, "the first seed")
     args = parser.parse_args(argv)
     if args.seeds < 1 or args.seconds <= 1.0 or args.vx <= 0:
         parser.error("need --seeds >= 1, --seconds > 1 and --vx > 0")
@@ -138,11 +136,8 @@ def main(argv=None) -> dict:
         log = jax.tree.map(lambda a: np.asarray(a[i]), logs)
         hm = jax.tree.map(lambda a: a[i], maps)
         state = log.state
-        ground = np.asarray(terrain.height(hm, jnp.asarray(state[:, 0:2])))
-        euler = np.asarray(model.matrix_to_euler(model.quaternion_to_matrix(
-            jnp.asarray(log.qpos_base[:, 3:7]))))
-        clearance = log.qpos_base[:, 2] - ground
-        fell = np.asarray(metrics.fallen(jnp.asarray(clearance), jnp.asarray(euler)))
+        euler, clearance, fell = rollout.fall_over_terrain(log, hm)
+        ground = np.asarray(log.qpos_base[:, 2]) - clearance  # terrain under the CoM
         distance = float(state[-1, 0] - state[0, 0])
         s = rollout.summarize(log, settle_time=1.0)
         survived = not fell.any()

@@ -212,3 +212,24 @@ def test_standing_five_seconds():
     z = np.asarray(log.qpos_base[:, 2])
     assert np.max(np.abs(z - z[0])) < 0.02
     assert not rollout.summarize(log)["fell"]
+
+
+def test_fall_over_terrain_measures_height_from_the_map():
+    # A trunk 0.5 m above the floor is standing; the same height over a 0.2 m pallet is a fall
+    # (0.3 m clearance < 0.35 m); a 0.6 rad roll is a fall anywhere.  Angles from the quaternion.
+    import types
+    hm = terrain.add_boxes(terrain.flat(x_range=(-1.0, 3.0), y_range=(-1.0, 1.0)),
+                           terrain.pallet_boxes(lengths=[1.0], heights=[0.2], gaps=[],
+                                                start=1.0, width=1.0))
+    roll = 0.6
+    quats = np.array([[1.0, 0, 0, 0], [1.0, 0, 0, 0],
+                      [np.cos(roll / 2), np.sin(roll / 2), 0, 0]])
+    xy = np.array([[0.0, 0.0], [1.5, 0.0], [0.0, 0.0]])
+    qpos = np.concatenate([xy, np.full((3, 1), 0.5), quats], axis=1)
+    state = np.zeros((3, 12))
+    state[:, 0:2] = xy
+    log = types.SimpleNamespace(qpos_base=qpos, state=state)
+    euler, clearance, fell = rollout.fall_over_terrain(log, hm)
+    np.testing.assert_allclose(clearance, [0.5, 0.3, 0.5], atol=1e-12)
+    np.testing.assert_allclose(euler[:, 0], [0.0, 0.0, roll], atol=1e-12)
+    assert fell.tolist() == [False, True, True]

@@ -41,6 +41,14 @@ def _stats(ms) -> dict:
             "max": float(ms.max()), "mean": float(ms.mean())}
 
 
+def add_timing_argument(parser, default: int, whose: str = "") -> None:
+    """The scenario scripts' ``--timing-ticks`` option (ticks replayed by ``replay_timing``;
+    0: none).  ``whose``: which trial is replayed, e.g. "the first trial"."""
+    of = f" of {whose}" if whose else ""
+    parser.add_argument("--timing-ticks", type=int, default=default,
+                        help=f"ticks{of} replayed for the real-time budget (sim.budget; 0: none)")
+
+
 def replay_timing(mj_model, config: SimConfig, trial: Trial, controller: ControllerParams,
                   log: SimLog, *, srbd: SRBDParameters | None = None,
                   ticks: int | None = None) -> dict:
@@ -124,4 +132,4 @@ def replay_timing(mj_model, config: SimConfig, trial: Trial, controller: Control
     }
 
 
-__all__ = ["PERIOD_MS", "replay_timing"]
+__all__ = ["PERIOD_MS", "add_timing_argument", "replay_timing"]

@@ -829,6 +829,17 @@ def compile_and_run(program, *args):
     return out, compile_s, time.perf_counter() - start
 
 
+def fall_over_terrain(log: SimLog, heightmap: Heightmap) -> tuple[np.ndarray, ...]:
+    """(euler (S, 3), clearance (S,), fell (S,)) of one trial's log (NumPy; call outside jit):
+    the trunk's ZYX angles, its height above ``heightmap`` under the CoM, and
+    ``metrics.fallen`` of the two (a fall measured from the terrain, not from z = 0)."""
+    euler = np.asarray(matrix_to_euler(quaternion_to_matrix(jnp.asarray(log.qpos_base[:, 3:7]))))
+    ground = np.asarray(terrain.height(heightmap, jnp.asarray(np.asarray(log.state)[:, 0:2])))
+    clearance = np.asarray(log.qpos_base[:, 2]) - ground
+    fell = np.asarray(metrics.fallen(jnp.asarray(clearance), jnp.asarray(euler)))
+    return euler, clearance, fell
+
+
 def summarize(log: SimLog, friction_coefficient=0.7, settle_time: float = 1.0) -> dict:
     """Scalar checks of one trial's log (NumPy; call outside jit).
 
@@ -887,6 +898,7 @@ def summarize(log: SimLog, friction_coefficient=0.7, settle_time: float = 1.0) -
 
 
 __all__ = [
+    "fall_over_terrain",
     "BoxMove",
     "ControllerParams",
     "MapUpdate",
