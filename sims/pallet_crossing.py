@@ -6,13 +6,22 @@ ranges), the same boxes in the MJX plant (``model.box_scene``: per-trial box geo
 controller's heightmap (foothold adaptation keeps feet ``edge_margin`` off the edges), and a
 forward command (``--speeds``, default 0.05 and 0.1 m/s, ``--trials`` layouts each).  All trials
 run as one vmapped program.  ``--mobility-off`` adds, for the first layout at the first speed,
-the same trial with the mobility weights M = 0 (Fig. 8).
+two trials without the mobility cost (Fig. 8): ``mobility_off``, the conventional NMPC that the
+mobility cost replaces (paper IV-A: with mobility "there is no need to separately specify
+tracking cost for roll and pitch", nor "the relative tracking task for the CoM Z position"),
+i.e. M = 0, roll and pitch tracked to the level reference 0 and the CoM height tracked at the
+nominal height above the stance footholds (``GeneratorParams.height_above_feet``), with the
+weights the mobility cost itself puts on (z, roll, pitch) at the nominal stance (the diagonal
+of its Gauss-Newton Hessian, ``level_baseline``; the paper gives no values); and
+``mobility_off_table2``, M = 0 with Table 2 unchanged (no weight on roll, pitch or height at
+all: the attitude is then left to drift), reported only.
 
 Checks (JSON): every trial crosses (its hind feet end beyond the last pallet) without a fall
 (trunk height above the terrain under the CoM > 0.35 m, |roll|, |pitch| < 0.5 rad); no planned
 touchdown point within 4.5 cm of a pallet edge (the actual touchdowns' distance is reported:
 they land 1-4 cm from the plan); with mobility on, the pitch rises while climbing and
-falls while descending (pitch range reported); with mobility off (if run) the pitch range.
+falls while descending (pitch range reported); with mobility off (if run) the base stays level
+(|planned and actual pitch| <= ``LEVEL_CHECK_DEG``) and both pitch ranges are reported.
 Plots: pitch and CoM z vs x with the pallet edges (Fig. 9), foot trajectories of one trial,
 pitch with and without mobility (Fig. 8).  ``realtime``: the real-time budget of the first trial
 (``sim.budget.replay_timing``: one robot's reference generator + RTI step per tick vs 40 ms).
@@ -43,6 +52,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from nmpc_jax import model, render, terrain  # noqa: E402
+from nmpc_jax import ocp as ocp_lib  # noqa: E402
 from nmpc_jax.reference import gait as gait_lib  # noqa: E402
 from nmpc_jax.robot import LEG_NAMES  # noqa: E402
 from nmpc_jax.sim import budget, rollout  # noqa: E402
@@ -52,6 +62,8 @@ PALLET_WIDTH = 1.6
 # The foothold adaptation's margin (stepping.DEFAULT_EDGE_MARGIN) less the interpolation
 # tolerance of the edge field: planned touchdowns closer than this fail the check [m].
 EDGE_CHECK = 0.045
+# Mobility-off baseline (Fig. 8): the level check on planned and actual pitch [deg].
+LEVEL_CHECK_DEG = 3.0
 
 
 def layouts(n_trials: int, n_pallets: int, seed: int):
@@ -81,6 +93,38 @@ def touchdowns(log):
     return events
 
 
+def level_baseline(controller, hip_offsets):
+    """(Q of z, roll, pitch (3,), nominal CoM height above the feet) of the conventional NMPC
+    without mobility: the mobility cost's (2c) Gauss-Newton Hessian diagonal in (z, roll,
+    pitch) at the level nominal stance (all four feet at hip + C p_hf^ref), and that stance's
+    height -mean(hip z + C p_hf,z^ref)."""
+    ref = controller.generator.hip_to_foot_ref
+    height = -jnp.mean(hip_offsets[:, 2] + ref[:, 2])
+    x0 = jnp.zeros(12, hip_offsets.dtype).at[2].set(height)
+    feet = x0[:3] + hip_offsets + ref
+
+    def residual(zrp):
+        return ocp_lib.hip_to_foot(x0.at[jnp.array([2, 6, 7])].set(zrp), feet,
+                                   hip_offsets).reshape(-1)
+
+    jac = jax.jacfwd(residual)(x0[jnp.array([2, 6, 7])])
+    return jnp.einsum("ri,r,ri->i", jac, controller.weights.mobility[0], jac), height
+
+
+def case_controller(controller, mode: str, hip_offsets):
+    """The controller of a case: Table 2 ("mobility"), M = 0 ("table2"), or M = 0 with z, roll
+    and pitch tracked (``level_baseline``; "level", the conventional NMPC of Fig. 8)."""
+    if mode == "mobility":
+        return controller
+    weights = controller.weights._replace(mobility=0.0 * controller.weights.mobility)
+    if mode == "level":
+        q, height = level_baseline(controller, hip_offsets)
+        weights = weights._replace(state=weights.state.at[:, jnp.array([2, 6, 7])].set(q))
+        controller = controller._replace(generator=controller.generator._replace(
+            height_above_feet=height))
+    return controller._replace(weights=weights)
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--pallets", type=int, default=3)
@@ -108,21 +152,21 @@ def main(argv=None) -> dict:
     run = rollout.make_rollout(m, config)
     ground = terrain.flat(x_range=(-1.0, end_x + 1.5), y_range=(-1.0, 1.0))
 
-    cases = []  # (name, speed, boxes, mobility_on)
+    cases = []  # (name, speed, boxes, mode): "mobility", "level" or "table2" (module docstring)
     for v in args.speeds:
-        cases += [(f"v{v:g}_layout{i}", v, b, True) for i, b in enumerate(boxes_per_trial)]
+        cases += [(f"v{v:g}_layout{i}", v, b, "mobility") for i, b in enumerate(boxes_per_trial)]
     if args.mobility_off:
-        cases.append((f"v{args.speeds[0]:g}_layout0_mobility_off", args.speeds[0],
-                      boxes_per_trial[0], False))
+        cases += [(f"v{args.speeds[0]:g}_layout0_{name}", args.speeds[0], boxes_per_trial[0],
+                   mode) for name, mode in (("mobility_off", "level"),
+                                            ("mobility_off_table2", "table2"))]
     trials, controllers = [], []
-    for _, v, boxes, mobility in cases:
+    hips = model.srbd_parameters(m).robot.hip_offsets
+    for _, v, boxes, mode in cases:
         trials.append(rollout.make_trial(((0.0, 0.0, 0.0), (v, 0.0, 0.0)),
                                          command_times=(0.0, 0.2), boxes=boxes))
         c = rollout.default_controller(m, gait_lib.walk(),
                                        heightmap=terrain.add_boxes(ground, boxes))
-        if not mobility:
-            c = c._replace(weights=c.weights._replace(mobility=0.0 * c.weights.mobility))
-        controllers.append(c)
+        controllers.append(case_controller(c, mode, hips))
     stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
     program = jax.jit(jax.vmap(run))
     bt, bc = stack(trials), stack(controllers)
@@ -131,7 +175,7 @@ def main(argv=None) -> dict:
         render.render_batch_trial(m, logs, bt, args.video, speed=2.0)
 
     results, per_case = {}, []
-    for i, (name, v, boxes, mobility) in enumerate(cases):
+    for i, (name, v, boxes, mode) in enumerate(cases):
         log = jax.tree.map(lambda a: np.asarray(a[i]), logs)
         hm = controllers[i].heightmap
         state = log.state
@@ -149,7 +193,9 @@ def main(argv=None) -> dict:
         hind_x = float(log.foot_positions[-1, 2:, 0].max())
         on_first = (state[:, 0] > edges[0]) & (state[:, 0] < edges[1])
         results[name] = {
-            "speed": v, "mobility": mobility,
+            "speed": v, "mobility": mode == "mobility",
+            "z_roll_pitch_weights": controllers[i].weights.state[0, [2, 6, 7]].tolist(),
+            "height_above_feet_m": float(controllers[i].generator.height_above_feet),
             "heights": np.asarray(boxes.height).round(3).tolist(),
             "edges_x": edges.round(3).tolist(),
             "crossed": bool(np.min(log.foot_positions[-1, :, 0]) > edges[-1]),
@@ -180,13 +226,20 @@ def main(argv=None) -> dict:
         "pitch_rises_and_falls_with_mobility": all(r["pitch_range_deg"][0] < -2.0
                                                    and r["pitch_range_deg"][1] > 2.0 for r in on),
     }
-    off = [r for r in results.values() if not r["mobility"]]
+    off = [r for r in results.values() if not r["mobility"] and r["z_roll_pitch_weights"][2] > 0]
+    if off:
+        level = off[0]
+        checks["level_base_with_mobility_off"] = bool(
+            not level["fell"] and max(abs(a) for a in level["pitch_range_deg"]
+                                      + level["planned_pitch_range_deg"]) <= LEVEL_CHECK_DEG)
     result = {
         "scenario": {"pallets": args.pallets, "trials_per_speed": args.trials,
                      "speeds": args.speeds, "seconds": ticks * 0.04, "seed": args.seed,
                      "first_pallet_x": FIRST_PALLET},
         "checks": checks, "all_passed": bool(all(checks.values())), "trials": results,
         "mobility_off": off[0] if off else None,
+        "mobility_off_table2": next((r for n, r in results.items() if n.endswith("_table2")),
+                                    None),
         "timing": {"compile_s": compile_s, "run_s": wall_s, "trials": len(cases),
                    "robot_s_per_wall_s": len(cases) * ticks * 0.04 / wall_s,
                    "vmapped_program_ms_per_tick": 1e3 * wall_s / ticks,
@@ -210,8 +263,7 @@ def main(argv=None) -> dict:
         ax_p.axvline(edge, c="k", ls="--", lw=0.5)
     ax_p.set_ylabel("pitch [deg] (< 0: nose up)")
     ax_z.set_ylabel("CoM z [m]")
-    name, log, _, boxes, tds = per_case[-1] if results[per_case[-1][0]]["mobility"] else \
-        per_case[-2]
+    name, log, _, boxes, tds = [c for c in per_case if results[c[0]]["mobility"]][-1]
     for leg in range(4):
         line, = ax_f.plot(log.foot_positions[:, leg, 0], log.foot_positions[:, leg, 2], lw=0.7,
                           label=LEG_NAMES[leg])
@@ -235,7 +287,9 @@ def main(argv=None) -> dict:
         fig8, ax = plt.subplots(figsize=(9, 4))
         for name, log, euler, _, _ in per_case:
             if name.startswith(f"v{args.speeds[0]:g}_layout0"):
-                label = "mobility off" if "off" in name else "mobility on"
+                label = {"mobility_off": "mobility off (level tracking)",
+                         "mobility_off_table2": "M = 0, Table 2"}.get(
+                    name.split("layout0_")[-1], "mobility on")
                 ax.plot(log.time, np.degrees(euler[:, 1]), label=f"actual, {label}")
                 ax.plot(log.time, np.degrees(log.planned_state[:, 7]), ":",
                         label=f"planned, {label}")

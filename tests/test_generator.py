@@ -207,6 +207,33 @@ def test_foothold_offsets_move_swing_footholds(setup):
         generator_params(foothold_offsets=np.zeros((4, 3)))
 
 
+def test_height_above_feet_tracks_the_stance_footholds(setup):
+    # height_above_feet = h > 0: x_ref z of stage k = mean z of its stance footholds + h
+    # (numpy, on a pallet under the front feet' touchdowns); 0 (the paper's) holds the current
+    # height; nothing else of the StageData changes.
+    hm, model, x, feet = setup
+    hm = terrain.add_boxes(hm, terrain.pallet_boxes(lengths=[1.0], heights=[0.15], gaps=[],
+                                                    start=0.5, width=1.6))
+    command = make_command((0.1, 0.0), 0.0)
+    base, _ = generate_jit(x, feet, command, gait.initial_state(0.0), hm, model,
+                           generator_params(gait.walk()), horizon=N)
+    h = 0.55
+    rel, _ = generate_jit(x, feet, command, gait.initial_state(0.0), hm, model,
+                          generator_params(gait.walk(), height_above_feet=h), horizon=N)
+    np.testing.assert_allclose(base.x_ref[:, 2], float(x[2]), atol=1e-12)
+    flags = np.asarray(rel.contact_flags)
+    z = np.asarray(rel.foot_positions[..., 2])
+    assert np.ptp(z) > 0.1  # some footholds on the pallet, some on the floor
+    expected = np.array([z[k, flags[k] > 0.5].mean() for k in range(N)]) + h
+    np.testing.assert_allclose(rel.x_ref[:N, 2], expected, atol=1e-12)
+    np.testing.assert_allclose(rel.x_ref[N, 2], expected[-1], atol=1e-12)
+    np.testing.assert_allclose(np.delete(np.asarray(rel.x_ref), 2, axis=1),
+                               np.delete(np.asarray(base.x_ref), 2, axis=1), atol=1e-12)
+    np.testing.assert_allclose(rel.foot_positions, base.foot_positions, atol=1e-12)
+    with pytest.raises(ValueError, match="height_above_feet"):
+        generator_params(height_above_feet=-0.1)
+
+
 def test_velocity_feedback_moves_touchdowns_by_the_velocity_error(setup):
     # Capture-point step adjustment: with gain k every planned touchdown moves by
     # k (v_c - v_ref) (world x-y); stance feet in progress stay where they are; k = 0 is (13).

@@ -9,15 +9,20 @@ _script = sims_scripts.load
 
 @pytest.mark.slow
 def test_pallet_climb_short(tmp_path):
-    # 8 s at 0.1 m/s: onto a 13-17 cm pallet; the trunk pitches nose up while climbing.
+    # 8 s at 0.1 m/s: onto a 13-17 cm pallet; the trunk pitches nose up while climbing; the
+    # conventional NMPC without mobility (level and height tracking) stays level (Fig. 8).
     result = _script("pallet_crossing").main(
         ["--pallets", "1", "--trials", "1", "--speeds", "0.1", "--seconds", "8",
-         "--out", str(tmp_path)])
-    trial = next(iter(result["trials"].values()))
+         "--mobility-off", "--out", str(tmp_path)])
+    trial = result["trials"]["v0.1_layout0"]
     assert not trial["fell"]
     assert trial["pitch_range_deg"][0] < -5.0
     assert result["checks"]["planned_touchdowns_off_edges"]
+    level = result["mobility_off"]
+    assert not level["fell"] and max(map(abs, level["pitch_range_deg"])) < 3.0
+    assert result["checks"]["level_base_with_mobility_off"]
     assert (tmp_path / "pallet_crossing.png").exists()
+    assert (tmp_path / "pallet_mobility_on_off.png").exists()
 
 
 @pytest.mark.slow

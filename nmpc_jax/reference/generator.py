@@ -18,7 +18,10 @@ are then integrated with explicit Euler in the world frame with the stage sampli
 starting from the current x-y position and yaw.  Roll and pitch references are 0 and the CoM
 frame angular velocity reference is omega^usr (equal to R^T omega^usr since roll = pitch = 0).
 The z reference and the vertical velocity reference are not tracked (weight 0, Table 2); x_ref z
-holds the current height and v_z = 0, which keeps x_ref usable as an initial guess.
+holds the current height and v_z = 0, which keeps x_ref usable as an initial guess.  With
+``height_above_feet`` = h > 0 (not the paper's NMPC: the terrain-relative height tracking that
+its mobility cost replaces, section IV-A, for a baseline without it) x_ref z of stage k is the
+mean height of the stage's stance footholds plus h (stage N repeats stage N - 1).
 
 Force reference: m g / n_stance on f_z of each stance foot (``nmpc_jax.ocp.force_reference``).
 Contact sequence: eq. (11) from the gait counter (``gait``); footholds, normals: (12)-(13) (with
@@ -135,6 +138,8 @@ class GeneratorParams(NamedTuple):
     foothold_lock_distance: a held point is replaced by a new one closer than this
                           (which follows the hip) but not by a farther one (a jump
                           of the adaptation) [m]                                   ()
+    height_above_feet:    h > 0: x_ref z = mean stance-foothold height + h per stage
+                          (module docstring); 0 = hold the current height (paper)  ()
     """
 
     gait: GaitParams
@@ -152,6 +157,7 @@ class GeneratorParams(NamedTuple):
     disturbance_limit: Array
     foothold_lock: Array
     foothold_lock_distance: Array
+    height_above_feet: Array
 
 
 def make_command(velocity=(0.0, 0.0), yaw_rate=0.0, dtype=jnp.float64) -> Command:
@@ -176,6 +182,7 @@ def generator_params(
     disturbance_limit=DEFAULT_DISTURBANCE_LIMIT,
     foothold_lock=DEFAULT_FOOTHOLD_LOCK,
     foothold_lock_distance=DEFAULT_FOOTHOLD_LOCK_DISTANCE,
+    height_above_feet=0.0,
     dtype=jnp.float64,
 ) -> GeneratorParams:
     """GeneratorParams with the paper's defaults (walk gait, mu = 0.7, 0 <= f_z <= 500 N,
@@ -206,6 +213,7 @@ def generator_params(
         disturbance_limit=jnp.asarray(disturbance_limit, dtype),
         foothold_lock=jnp.asarray(foothold_lock, dtype),
         foothold_lock_distance=jnp.asarray(foothold_lock_distance, dtype),
+        height_above_feet=jnp.asarray(height_above_feet, dtype),
     )
     validate_params(params)
     return params
@@ -236,6 +244,7 @@ def validate_params(params: GeneratorParams) -> None:
         "disturbance_limit": (params.disturbance_limit, ()),
         "foothold_lock": (params.foothold_lock, ()),
         "foothold_lock_distance": (params.foothold_lock_distance, ()),
+        "height_above_feet": (params.height_above_feet, ()),
     }
     for name, (value, shape) in shapes.items():
         if np.shape(value) != shape:
@@ -252,6 +261,8 @@ def validate_params(params: GeneratorParams) -> None:
         ("foothold_lock", params.foothold_lock, lambda v: v >= 0, "non-negative"),
         ("foothold_lock_distance", params.foothold_lock_distance, lambda v: v >= 0,
          "non-negative (m)"),
+        ("height_above_feet", params.height_above_feet, lambda v: v >= 0,
+         "non-negative (m; 0 = off)"),
     )
     for name, value, predicate, what in checks:
         if _is_concrete(value):
@@ -394,6 +405,8 @@ def generate(
         search_radius=search_radius,
         **_foothold_lock(locked_footholds, gait_state, params),
     )
+    x_ref = _terrain_relative_height(x_ref, footholds.positions, contact_flags,
+                                     params.height_above_feet)
     stage = make_stage_data(
         x_ref,
         footholds.positions,
@@ -407,6 +420,18 @@ def generate(
         hip_to_foot_ref=jnp.broadcast_to(params.hip_to_foot_ref, (horizon, NUM_FEET, 3)),
     )
     return stage, advance(gait_state, params)
+
+
+def _terrain_relative_height(x_ref: Array, footholds: Array, contact_flags: Array,
+                             height: Array) -> Array:
+    """x_ref with z = mean stance-foothold height + ``height`` per stage when height > 0
+    (stage N repeats stage N - 1; a stage without stance feet averages all four)."""
+    stance = contact_flags
+    n = jnp.sum(stance, axis=-1)
+    mean_z = jnp.where(n > 0, jnp.sum(stance * footholds[..., 2], axis=-1) / jnp.maximum(n, 1.0),
+                       jnp.mean(footholds[..., 2], axis=-1))
+    z = jnp.concatenate([mean_z, mean_z[-1:]]) + height
+    return x_ref.at[:, 2].set(jnp.where(height > 0, z, x_ref[:, 2]))
 
 
 def _foothold_lock(locked_footholds, gait_state: GaitState, params: GeneratorParams) -> dict:
