@@ -23,8 +23,10 @@ the controller's mu (the robustness cost is meant to give margin against such er
 Checks (JSON): with the robustness cost the robot enters without a fall and its LF foot stands
 on the wall; the LF ground-reaction force (planned u_0, WBC f^d and the simulated contact force)
 stays inside mu f_n in the wall's contact frame: the largest |f_t| / (mu f_n) (Euclidean,
-Fig. 11) and max(|f_t1|, |f_t2|) / (mu f_n) (the pyramid (7)) are reported; with rho = 0:
-fall / no fall, the same ratios and the LF slip on the wall (all before a fall).
+Fig. 11), max(|f_t1|, |f_t2|) / (mu f_n) (the pyramid (7)) and the fraction of samples above
+0.9 are reported; the simulated force keeps ``MARGIN`` off the cone, and at most a fifth as
+many planned samples come above 0.9 as with rho = 0; with rho = 0: fall / no fall, the same
+ratios and the LF slip on the wall (all before a fall).
 The real-time budget (``sim.budget.replay_timing``) of the first trial is in ``realtime``.
 Plots: ``chimney_grf.png`` (Figs. 10-11: LF f_t1, f_t2 with +-mu f_n over one gait cycle, and
 f_n vs |f_t| with the cone bound), ``chimney_walk.png`` (CoM x, trunk height, roll, LF foot y-z).
@@ -62,6 +64,7 @@ from nmpc_jax.rotations import contact_frame  # noqa: E402
 from nmpc_jax.sim import budget, metrics, rollout  # noqa: E402
 
 LF = 0
+MARGIN = 0.05  # of |f_t| / (mu f_n) from the cone, for the simulated LF force with rho
 WALL_TILT = math.radians(20.0)  # a foothold whose normal is tilted more than this is on a wall
 MAP_X = (-1.0, 4.0)
 MAP_Y = (-1.0, 1.0)
@@ -140,6 +143,7 @@ def lf_forces(log, hm, mu, until=np.inf):
             "p95_tangential_over_mu_fn": float(np.percentile(euclid[loaded], 95))
             if loaded.any() else None,
             "max_pyramid_ratio": float(pyramid[loaded].max()) if loaded.any() else None,
+            "fraction_above_0.9": float(np.mean(euclid[loaded] > 0.9)) if loaded.any() else None,
             "_local": local, "_mask": loaded,
         }
     return out
@@ -292,6 +296,13 @@ def main(argv=None) -> dict:
         and on["lf_force"]["wbc"]["max_pyramid_ratio"] <= 1.0 + 1e-6,
         "robustness_moves_lf_force_towards_normal": ratio(on, "planned") is not None
         and ratio(off, "planned") is not None and ratio(on, "planned") < ratio(off, "planned"),
+        # The force that acts (MuJoCo's contact force) keeps MARGIN off the cone with rho, and
+        # at most a fifth as many planned samples come within 0.9 of it as without.
+        "lf_simulated_force_keeps_margin": ratio(on, "simulated") is not None
+        and ratio(on, "simulated") <= 1.0 - MARGIN,
+        "robustness_keeps_planned_forces_off_the_cone": ratio(off, "planned") is not None
+        and on["lf_force"]["planned"]["fraction_above_0.9"]
+        <= 0.2 * off["lf_force"]["planned"]["fraction_above_0.9"],
     }
     result = {
         "scenario": {"speed": args.speed, "seconds": args.seconds, "incline_deg": args.incline,
