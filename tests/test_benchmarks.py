@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from benchmarks import cli, common, compile_time, latency, peers, report, throughput
+from benchmarks import cli, common, compile_time, latency, peers, phases, report, throughput
 from nmpc_jax.peers import casadi_nlp, casadi_rti
 from nmpc_jax.types import Trajectory
 
@@ -93,6 +93,19 @@ def test_latency_report_schema(tmp_path):
         _positive_finite_stats(row[key])
     assert sum(row["rti_status"].values()) == 3
     assert "| 10 | float64 |" in report.markdown([rep])
+
+
+def test_phases_breakdown():
+    rep = phases.run(N, "float64", repeats=2, warm_ticks=1, solver=SOLVER)
+    assert rep["qp_iterations"] >= 1
+    for group in ("phases", "ipm_pieces"):
+        for name, t in rep[group].items():
+            assert common.finite_positive(t["median_us"]), (name, t)
+            assert 0 < t["min_us"] <= t["median_us"], (name, t)
+    assert set(rep["ipm_pieces"]) == {"barrier_hessian", "factorize", "solve_vector", "forward",
+                                      "measure", "dispatch"}
+    assert math.isclose(rep["ipm_pieces"]["factorize"]["per_stage_median_us"] * N,
+                        rep["ipm_pieces"]["factorize"]["median_us"])
 
 
 @pytest.mark.slow

@@ -1,0 +1,127 @@
+"""Where one RTI step's time goes: each phase and each IPM piece timed on its own, one robot.
+
+On one warm tick of the benchmark scenario (``warm_ticks`` into the closed loop, as ``floor``
+and ``throughput`` use) this times, each jitted on its own and each call ended by
+``block_until_ready``: ``rti.rti_step``, ``rti.prepare`` and ``rti.feedback`` on the same
+inputs, and the pieces of one IPM iteration (``qp.ipm``) on that tick's QP at its solution's
+multipliers and slacks: the barrier Hessian H~ = H + D^T Sigma D, the Riccati factorisation
+(with its first vector pass), a second vector pass, a forward pass, and the residual
+measurement (with its costate scan).  A near-empty jitted call gives the dispatch cost.
+
+    python -m benchmarks.phases --N 50 --dtype float64 --repeats 300      # JSON on stdout
+
+Medians and minima over ``repeats`` calls, in microseconds; "per_stage" divides a sweep by N.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
+def _times(fn, *args, repeats: int) -> dict:
+    import jax
+    import numpy as np
+
+    jax.block_until_ready(fn(*args))
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        out.append(time.perf_counter() - t0)
+    return {"median_us": 1e6 * float(np.median(out)), "min_us": 1e6 * float(np.min(out))}
+
+
+def run(N: int, dtype: str, repeats: int, warm_ticks: int = 10, solver=None) -> dict:
+    """The figures of the module docstring; ``solver``: a ``common.SolverConfig`` (default:
+    nmpc_jax's options)."""
+    import jax
+    import jax.numpy as jnp
+
+    from benchmarks import common
+    from nmpc_jax.qp import ipm, riccati
+
+    solver = common.SolverConfig() if solver is None else solver
+    loop = common.ClosedLoop(N, dtype, solver.options())
+    options = loop.options
+    last = {}
+    loop.run(1, warmup=warm_ticks, on_tick=lambda tick, record: last.update(tick=tick))
+    tick = last["tick"]
+    prepared = loop.prepare(tick.ocp, tick.state, options=options)
+    _, result = loop.feedback(prepared, tick.x0, options=options)
+    qp = prepared.qp._replace(x0=tick.x0 - prepared.linearization.xs[0])
+    st = ipm._stack(qp)
+    it = result.qp_iterate
+    nx = qp.x0.shape[0]
+
+    def barrier_hessian(st, qp, lam, s):
+        barrier = jnp.einsum("kci,kcj->kij", qp.D * (lam / s)[..., None], qp.D)
+        return st.H.at[:, nx:, nx:].add(barrier)
+
+    h_tilde = jax.jit(barrier_hessian)(st, qp, it.lam, it.s)
+    factorize = jax.jit(riccati.factorize)
+    factor, vector = factorize(h_tilde, st.g, qp.Q[-1], qp.q[-1], st.M, qp.b)
+    pieces = {
+        "barrier_hessian": (jax.jit(barrier_hessian), st, qp, it.lam, it.s),
+        "factorize": (factorize, h_tilde, st.g, qp.Q[-1], qp.q[-1], st.M, qp.b),
+        "solve_vector": (jax.jit(riccati.solve_vector), factor, st.g, qp.q[-1], st.M, qp.b),
+        "forward": (jax.jit(riccati.forward), factor, vector, st.M, qp.b, qp.x0),
+        "measure": (jax.jit(lambda qp, st, it: ipm._measure(qp, st, it, 1)), qp, st, it),
+        "dispatch": (jax.jit(lambda a: a + 1.0), tick.x0),
+    }
+    phases = {
+        "rti_step": (lambda: loop.rti_step(tick.ocp, tick.state, tick.x0, options=options),),
+        "prepare": (lambda: loop.prepare(tick.ocp, tick.state, options=options),),
+        "feedback": (lambda: loop.feedback(prepared, tick.x0, options=options),),
+    }
+    out = {"N": N, "dtype": dtype, "repeats": repeats,
+           "qp_iterations": int(result.stats.iterations),
+           "machine": common.machine_info(), "phases": {}, "ipm_pieces": {}}
+    for name, (fn, *args) in phases.items():
+        out["phases"][name] = _times(fn, *args, repeats=repeats)
+    for name, (fn, *args) in pieces.items():
+        t = _times(fn, *args, repeats=repeats)
+        if name in ("factorize", "solve_vector", "forward"):
+            t["per_stage_median_us"] = t["median_us"] / N
+        out["ipm_pieces"][name] = t
+    p = out["ipm_pieces"]
+    # One IPM iteration makes one factorisation, one more vector pass, two forward passes, one
+    # barrier Hessian and one measurement (qp.ipm._solve_qp's loop body).
+    out["ipm_iteration_from_pieces_us"] = (
+        p["barrier_hessian"]["median_us"] + p["factorize"]["median_us"]
+        + p["solve_vector"]["median_us"] + 2 * p["forward"]["median_us"]
+        + p["measure"]["median_us"])
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--N", type=int, default=50)
+    parser.add_argument("--dtype", choices=("float32", "float64"), default="float64")
+    parser.add_argument("--repeats", type=int, default=300)
+    parser.add_argument("--device", choices=("cpu", "gpu"), default=None)
+    parser.add_argument("--json", default=None, help="also write the figures to this file")
+    args = parser.parse_args(argv)
+    if args.N < 2 or args.repeats < 1:
+        parser.error("--N must be >= 2 and --repeats >= 1")
+    if args.device:
+        os.environ["JAX_PLATFORMS"] = "cuda" if args.device == "gpu" else "cpu"
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    out = run(args.N, args.dtype, args.repeats)
+    text = json.dumps(out, indent=2)
+    if args.json:
+        with open(args.json, "w") as f:
+            f.write(text)
+    print(text)
+    return out
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
