@@ -19,7 +19,6 @@ import argparse
 import json
 import os
 import sys
-import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
@@ -28,12 +27,10 @@ def _times(fn, *args, repeats: int) -> dict:
     import jax
     import numpy as np
 
+    from benchmarks import common
+
     jax.block_until_ready(fn(*args))
-    out = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        out.append(time.perf_counter() - t0)
+    out = [common.timed(fn, *args)[1] for _ in range(repeats)]
     return {"median_us": 1e6 * float(np.median(out)), "min_us": 1e6 * float(np.min(out))}
 
 

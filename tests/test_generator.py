@@ -207,6 +207,12 @@ def test_foothold_offsets_move_swing_footholds(setup):
         generator_params(foothold_offsets=np.zeros((4, 3)))
 
 
+def _plan(hm, model, x, feet, command, **params):
+    """generate() at the initial gait state with generator_params(walk, **params)."""
+    return generate_jit(x, feet, command, gait.initial_state(0.0), hm, model,
+                        generator_params(gait.walk(), **params), horizon=N)[0]
+
+
 def test_height_above_feet_tracks_the_stance_footholds(setup):
     # height_above_feet = h > 0: x_ref z of stage k = mean z of its stance footholds + h
     # (numpy, on a pallet under the front feet' touchdowns); 0 (the paper's) holds the current
@@ -215,11 +221,9 @@ def test_height_above_feet_tracks_the_stance_footholds(setup):
     hm = terrain.add_boxes(hm, terrain.pallet_boxes(lengths=[1.0], heights=[0.15], gaps=[],
                                                     start=0.5, width=1.6))
     command = make_command((0.1, 0.0), 0.0)
-    base, _ = generate_jit(x, feet, command, gait.initial_state(0.0), hm, model,
-                           generator_params(gait.walk()), horizon=N)
+    base = _plan(hm, model, x, feet, command)
     h = 0.55
-    rel, _ = generate_jit(x, feet, command, gait.initial_state(0.0), hm, model,
-                          generator_params(gait.walk(), height_above_feet=h), horizon=N)
+    rel = _plan(hm, model, x, feet, command, height_above_feet=h)
     np.testing.assert_allclose(base.x_ref[:, 2], float(x[2]), atol=1e-12)
     flags = np.asarray(rel.contact_flags)
     z = np.asarray(rel.foot_positions[..., 2])
@@ -240,11 +244,9 @@ def test_velocity_feedback_moves_touchdowns_by_the_velocity_error(setup):
     hm, model, x, feet = setup
     x = x.at[3:6].set(jnp.asarray([0.3, -0.45, 0.05]))
     command = make_command((0.1, 0.05), 0.0)
-    base, _ = generate_jit(x, feet, command, gait.initial_state(0.0), hm, model,
-                           generator_params(gait.walk()), horizon=N)
+    base = _plan(hm, model, x, feet, command)
     k = 0.23
-    moved, _ = generate_jit(x, feet, command, gait.initial_state(0.0), hm, model,
-                            generator_params(gait.walk(), velocity_feedback=k), horizon=N)
+    moved = _plan(hm, model, x, feet, command, velocity_feedback=k)
     c, s = math.cos(0.4), math.sin(0.4)
     v_ref = np.array([c * 0.1 - s * 0.05, s * 0.1 + c * 0.05])  # command in the world frame
     shift = k * (np.array([0.3, -0.45]) - v_ref)
