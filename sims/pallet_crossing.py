@@ -193,7 +193,7 @@ def main(argv=None) -> dict:
         hind_x = float(log.foot_positions[-1, 2:, 0].max())
         on_first = (state[:, 0] > edges[0]) & (state[:, 0] < edges[1])
         results[name] = {
-            "speed": v, "mobility": mode == "mobility",
+            "speed": v, "mode": mode, "mobility": mode == "mobility",
             "z_roll_pitch_weights": controllers[i].weights.state[0, [2, 6, 7]].tolist(),
             "height_above_feet_m": float(controllers[i].generator.height_above_feet),
             "heights": np.asarray(boxes.height).round(3).tolist(),
@@ -226,9 +226,9 @@ def main(argv=None) -> dict:
         "pitch_rises_and_falls_with_mobility": all(r["pitch_range_deg"][0] < -2.0
                                                    and r["pitch_range_deg"][1] > 2.0 for r in on),
     }
-    off = [r for r in results.values() if not r["mobility"] and r["z_roll_pitch_weights"][2] > 0]
-    if off:
-        level = off[0]
+    by_mode = {r["mode"]: r for r in reversed(list(results.values()))}  # first of each mode
+    level = by_mode.get("level")
+    if level is not None:
         checks["level_base_with_mobility_off"] = bool(
             not level["fell"] and max(abs(a) for a in level["pitch_range_deg"]
                                       + level["planned_pitch_range_deg"]) <= LEVEL_CHECK_DEG)
@@ -237,9 +237,8 @@ def main(argv=None) -> dict:
                      "speeds": args.speeds, "seconds": ticks * 0.04, "seed": args.seed,
                      "first_pallet_x": FIRST_PALLET},
         "checks": checks, "all_passed": bool(all(checks.values())), "trials": results,
-        "mobility_off": off[0] if off else None,
-        "mobility_off_table2": next((r for n, r in results.items() if n.endswith("_table2")),
-                                    None),
+        "mobility_off": level,
+        "mobility_off_table2": by_mode.get("table2"),
         "timing": {"compile_s": compile_s, "run_s": wall_s, "trials": len(cases),
                    "robot_s_per_wall_s": len(cases) * ticks * 0.04 / wall_s,
                    "vmapped_program_ms_per_tick": 1e3 * wall_s / ticks,
@@ -283,13 +282,12 @@ def main(argv=None) -> dict:
         fontsize=9)
     fig.tight_layout()
     fig.savefig(args.out / "pallet_crossing.png", dpi=100)
-    if off:
+    if level is not None:
         fig8, ax = plt.subplots(figsize=(9, 4))
         for name, log, euler, _, _ in per_case:
             if name.startswith(f"v{args.speeds[0]:g}_layout0"):
-                label = {"mobility_off": "mobility off (level tracking)",
-                         "mobility_off_table2": "M = 0, Table 2"}.get(
-                    name.split("layout0_")[-1], "mobility on")
+                label = {"mobility": "mobility on", "level": "mobility off (level tracking)",
+                         "table2": "M = 0, Table 2"}[results[name]["mode"]]
                 ax.plot(log.time, np.degrees(euler[:, 1]), label=f"actual, {label}")
                 ax.plot(log.time, np.degrees(log.planned_state[:, 7]), ":",
                         label=f"planned, {label}")

@@ -426,9 +426,9 @@ def _terrain_relative_height(x_ref: Array, footholds: Array, contact_flags: Arra
                              height: Array) -> Array:
     """x_ref with z = mean stance-foothold height + ``height`` per stage when height > 0
     (stage N repeats stage N - 1; a stage without stance feet averages all four)."""
-    stance = contact_flags
-    n = jnp.sum(stance, axis=-1)
-    mean_z = jnp.where(n > 0, jnp.sum(stance * footholds[..., 2], axis=-1) / jnp.maximum(n, 1.0),
+    n = jnp.sum(contact_flags, axis=-1)
+    mean_z = jnp.where(n > 0, jnp.sum(contact_flags * footholds[..., 2], axis=-1)
+                       / jnp.maximum(n, 1.0),
                        jnp.mean(footholds[..., 2], axis=-1))
     z = jnp.concatenate([mean_z, mean_z[-1:]]) + height
     return x_ref.at[:, 2].set(jnp.where(height > 0, z, x_ref[:, 2]))
