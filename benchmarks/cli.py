@@ -34,6 +34,9 @@ def _common_args(p: argparse.ArgumentParser) -> None:
                    help="JAX platform (default: JAX's default backend)")
     p.add_argument("--json", type=Path, default=None, help="write all figures to this file")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("--cpus", type=int, nargs="+", default=None,
+                   help="run on these CPU cores only (set before JAX starts; e.g. --cpus 0: "
+                        "XLA's CPU runtime then runs the small kernels of one robot inline)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -121,6 +124,15 @@ def _configure_jax(device: str | None) -> None:
     jax.config.update("jax_enable_x64", True)
 
 
+def _pin(cpus: list[int]) -> None:
+    if not hasattr(os, "sched_setaffinity"):
+        raise SystemExit("--cpus needs os.sched_setaffinity (Linux)")
+    available = os.sched_getaffinity(0)
+    if not set(cpus) <= available:
+        raise SystemExit(f"--cpus {cpus}: this process may run on {sorted(available)} only")
+    os.sched_setaffinity(0, set(cpus))
+
+
 def _solver_config(args):
     from benchmarks.common import SolverConfig
 
@@ -143,6 +155,8 @@ def main(argv: list[str] | None = None) -> int:
 
         print(report.markdown([json.loads(f.read_text()) for f in args.files], args.compare))
         return 0
+    if getattr(args, "cpus", None):
+        _pin(args.cpus)
     _configure_jax(args.device)
     solver = _solver_config(args)
     if args.command == "compile-worker":

@@ -113,6 +113,7 @@ def machine_info() -> dict:
         "cpu_model": _cpu_model(),
         "cpu_count": os.cpu_count(),
         "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "cpus": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
         "host_memory_bytes": _meminfo("MemTotal"),
         "load_average": list(os.getloadavg()),
         "platform": platform.platform(),

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks import common
+from benchmarks import common, kernels
 from benchmarks.throughput import _batch_inputs, _is_resource_exhausted
 from nmpc_jax import rti
 from nmpc_jax.types import NC, NU, NX, OCPData
@@ -55,6 +55,7 @@ class FloorConfig:
     noise: float = 1e-3
     seed: int = 0
     solver: common.SolverConfig = common.SolverConfig()
+    single_robot: bool = True
 
 
 def _median_time(fn, *args, repeats: int) -> float:
@@ -232,7 +233,49 @@ def run(config: FloorConfig, progress: bool = True) -> dict:
             * iterations,
         },
     }
+    if config.single_robot:
+        note("single robot: kernels launched (compiled HLO) and their fixed costs")
+        result_row["single_robot"] = single_robot_floor(
+            loop, tick, rate_f, prep_cost["flops_per_robot"], iteration_work["flops_per_robot"],
+            config.repeats)
     return common.report("floor", config, options, [result_row])
+
+
+def single_robot_floor(loop, tick, flops_per_s: float, prepare_flops: float | None,
+                       iteration_flops: float, repeats: int) -> dict:
+    """One robot's RTI step and converged SQP on ``tick``: kernels launched and loop steps
+    (``kernels.count_kernels`` of the compiled programs at the measured iterations), their least
+    fixed cost on this device (``kernels.measure_launch_costs``), the FLOP floor at the batched
+    product rate and the measured time.  Kernels run one after another, so a program takes at
+    least launch floor + FLOP floor."""
+    options = loop.options
+    costs = kernels.measure_launch_costs(loop.N, loop.dtype, repeats)
+    _, res = loop.rti_step(tick.ocp, tick.state, tick.x0, options=options)
+    t_rti = _median_time(lambda: loop.rti_step(tick.ocp, tick.state, tick.x0, options=options),
+                         repeats=max(repeats, 20))
+    sqp = loop.sqp(tick.ocp, tick.x0, tick.state.trajectory, options=options)
+    t_sqp = _median_time(lambda: loop.sqp(tick.ocp, tick.x0, tick.state.trajectory,
+                                          options=options), repeats=max(repeats // 2, 5))
+    qp_its, sqp_its, sqp_qp_its = (int(res.stats.iterations), int(sqp.iterations),
+                                   int(sqp.qp_iterations))
+    programs = {
+        "rti_step": (kernels.program_counts(loop.rti_step, tick.ocp, tick.state, tick.x0,
+                                            options=options), [qp_its], 1, qp_its, t_rti),
+        "sqp": (kernels.program_counts(loop.sqp, tick.ocp, tick.x0, tick.state.trajectory,
+                                       options=options),
+                [sqp_its, sqp_qp_its], sqp_its, sqp_qp_its, t_sqp),
+    }
+    out = {"launch_costs": costs}
+    for name, (count, trips, prepares, qp_iterations, measured) in programs.items():
+        done = kernels.executed(count, trips)
+        launch = kernels.launch_floor(done, costs)
+        flop = None if prepare_flops is None else (
+            (prepares * prepare_flops + qp_iterations * iteration_flops) / flops_per_s)
+        out[name] = {**done, "loop_trips": trips, "qp_iterations": qp_iterations,
+                     "kernels_by_opcode": count.by_opcode, "launch_floor_s": launch,
+                     "flop_floor_s": flop,
+                     "floor_s": None if flop is None else launch + flop, "measured_s": measured}
+    return out
 
 
 def print_report(report: dict) -> None:
@@ -257,3 +300,16 @@ def print_report(report: dict) -> None:
         if floor["steps_per_s"]:
             print(f"  floor: {floor['steps_per_s']:,.0f} steps/s; measured / floor = "
                   f"{floor['measured_over_floor']:.1f}x")
+        single = r.get("single_robot")
+        if single:
+            c = single["launch_costs"]
+            print(f"  one robot: {c['s_per_kernel'] * 1e6:.3f} us per kernel, "
+                  f"{c['s_per_loop_step'] * 1e6:.3f} us per loop step")
+            for name in ("rti_step", "sqp"):
+                p = single[name]
+                flop = "n/a" if p["flop_floor_s"] is None else f"{p['flop_floor_s'] * 1e3:.2f}"
+                total = "n/a" if p["floor_s"] is None else f"{p['floor_s'] * 1e3:.2f}"
+                print(f"    {name} ({p['qp_iterations']} QP it.): {p['kernels']:,} kernels, "
+                      f"{p['loop_steps']:,} loop steps -> launch floor "
+                      f"{p['launch_floor_s'] * 1e3:.2f} ms + FLOP floor {flop} ms = {total} ms;"
+                      f" measured {p['measured_s'] * 1e3:.2f} ms")

@@ -159,3 +159,19 @@ def test_compile_cold_and_cached():
     for run in (cold, cached):
         for key in ("lower_s", "compile_s", "first_run_s"):
             assert common.finite_positive(run[key])
+
+
+def test_single_robot_floor_is_below_the_measured_time():
+    from benchmarks import floor
+
+    loop = common.ClosedLoop(N, "float64", SOLVER.options())
+    last = {}
+    loop.run(1, warmup=2, on_tick=lambda tick, record: last.update(tick=tick))
+    work = floor.qp_iteration_work(N, 8, state_constraints=SOLVER.options().qp.state_constraints)
+    out = floor.single_robot_floor(loop, last["tick"], 5e9, 1e5, work["flops_per_robot"],
+                                   repeats=3)
+    for name in ("rti_step", "sqp"):
+        p = out[name]
+        assert p["kernels"] > 100 and p["loop_steps"] >= N, (name, p)
+        assert 0 < p["launch_floor_s"] < p["floor_s"] <= p["measured_s"], (name, p)
+    assert out["sqp"]["kernels"] > out["rti_step"]["kernels"]
