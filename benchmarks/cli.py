@@ -61,6 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=16384)
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--bandwidth-mib", type=int, default=1024)
+    p.add_argument("--no-single-robot", action="store_true",
+                   help="skip the single-robot launch floor (kernel counts of rti_step and SQP)")
     _solver_args(p)
 
     p = sub.add_parser("throughput", help="vmapped RTI steps over growing batches")
@@ -189,7 +191,8 @@ def main(argv: list[str] | None = None) -> int:
 
         report = mod.run(mod.FloorConfig(
             N=args.N, dtype=args.dtype, batch=args.batch, repeats=args.repeats,
-            bandwidth_mib=args.bandwidth_mib, solver=solver), progress)
+            bandwidth_mib=args.bandwidth_mib, single_robot=not args.no_single_robot,
+            solver=solver), progress)
     elif args.command == "compile":
         from benchmarks import compile_time as mod
 
