@@ -63,6 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bandwidth-mib", type=int, default=1024)
     p.add_argument("--no-single-robot", action="store_true",
                    help="skip the single-robot launch floor (kernel counts of rti_step and SQP)")
+    p.add_argument("--single-robot-no-sqp", action="store_true",
+                   help="single-robot launch floor of the RTI step only")
     _solver_args(p)
 
     p = sub.add_parser("throughput", help="vmapped RTI steps over growing batches")
@@ -192,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         report = mod.run(mod.FloorConfig(
             N=args.N, dtype=args.dtype, batch=args.batch, repeats=args.repeats,
             bandwidth_mib=args.bandwidth_mib, single_robot=not args.no_single_robot,
+            single_robot_sqp=not args.single_robot_no_sqp,
             solver=solver), progress)
     elif args.command == "compile":
         from benchmarks import compile_time as mod

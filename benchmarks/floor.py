@@ -56,6 +56,7 @@ class FloorConfig:
     seed: int = 0
     solver: common.SolverConfig = common.SolverConfig()
     single_robot: bool = True
+    single_robot_sqp: bool = True
 
 
 def _median_time(fn, *args, repeats: int) -> float:
@@ -237,34 +238,39 @@ def run(config: FloorConfig, progress: bool = True) -> dict:
         note("single robot: kernels launched (compiled HLO) and their fixed costs")
         result_row["single_robot"] = single_robot_floor(
             loop, tick, rate_f, prep_cost["flops_per_robot"], iteration_work["flops_per_robot"],
-            config.repeats)
+            config.repeats, sqp=config.single_robot_sqp, note=note)
     return common.report("floor", config, options, [result_row])
 
 
 def single_robot_floor(loop, tick, flops_per_s: float, prepare_flops: float | None,
-                       iteration_flops: float, repeats: int) -> dict:
+                       iteration_flops: float, repeats: int, sqp: bool = True,
+                       note=lambda msg: None) -> dict:
     """One robot's RTI step and converged SQP on ``tick``: kernels launched and loop steps
     (``kernels.count_kernels`` of the compiled programs at the measured iterations), their least
     fixed cost on this device (``kernels.measure_launch_costs``), the FLOP floor at the batched
     product rate and the measured time.  Kernels run one after another, so a program takes at
     least launch floor + FLOP floor."""
     options = loop.options
+    note("  launch costs (scans of dependent and independent products)")
     costs = kernels.measure_launch_costs(loop.N, loop.dtype, repeats)
+    note("  rti_step")
     _, res = loop.rti_step(tick.ocp, tick.state, tick.x0, options=options)
     t_rti = _median_time(lambda: loop.rti_step(tick.ocp, tick.state, tick.x0, options=options),
                          repeats=max(repeats, 20))
-    sqp = loop.sqp(tick.ocp, tick.x0, tick.state.trajectory, options=options)
-    t_sqp = _median_time(lambda: loop.sqp(tick.ocp, tick.x0, tick.state.trajectory,
-                                          options=options), repeats=max(repeats // 2, 5))
-    qp_its, sqp_its, sqp_qp_its = (int(res.stats.iterations), int(sqp.iterations),
-                                   int(sqp.qp_iterations))
+    qp_its = int(res.stats.iterations)
     programs = {
         "rti_step": (kernels.program_counts(loop.rti_step, tick.ocp, tick.state, tick.x0,
                                             options=options), [qp_its], 1, qp_its, t_rti),
-        "sqp": (kernels.program_counts(loop.sqp, tick.ocp, tick.x0, tick.state.trajectory,
-                                       options=options),
-                [sqp_its, sqp_qp_its], sqp_its, sqp_qp_its, t_sqp),
     }
+    if sqp:
+        note("  sqp")
+        out_sqp = loop.sqp(tick.ocp, tick.x0, tick.state.trajectory, options=options)
+        t_sqp = _median_time(lambda: loop.sqp(tick.ocp, tick.x0, tick.state.trajectory,
+                                              options=options), repeats=max(repeats // 2, 5))
+        sqp_its, sqp_qp_its = int(out_sqp.iterations), int(out_sqp.qp_iterations)
+        programs["sqp"] = (kernels.program_counts(loop.sqp, tick.ocp, tick.x0,
+                                                  tick.state.trajectory, options=options),
+                           [sqp_its, sqp_qp_its], sqp_its, sqp_qp_its, t_sqp)
     out = {"launch_costs": costs}
     for name, (count, trips, prepares, qp_iterations, measured) in programs.items():
         done = kernels.executed(count, trips)
@@ -306,6 +312,8 @@ def print_report(report: dict) -> None:
             print(f"  one robot: {c['s_per_kernel'] * 1e6:.3f} us per kernel, "
                   f"{c['s_per_loop_step'] * 1e6:.3f} us per loop step")
             for name in ("rti_step", "sqp"):
+                if name not in single:
+                    continue
                 p = single[name]
                 flop = "n/a" if p["flop_floor_s"] is None else f"{p['flop_floor_s'] * 1e3:.2f}"
                 total = "n/a" if p["floor_s"] is None else f"{p['floor_s'] * 1e3:.2f}"
