@@ -188,9 +188,9 @@ def _chain_point(N: int, k: int, dtype, repeats: int, dependent: bool) -> dict:
             return outs[-1], jnp.stack([o[0] for o in outs])
         return jax.lax.scan(body, v, m)
 
-    fn = jax.jit(sweep)
     v = jnp.ones((nx,), dtype)
-    count = program_counts(fn, mats, v)
+    fn = jax.jit(sweep).lower(mats, v).compile()   # compiled once: counted and timed
+    count = count_kernels(fn.as_text())
     jax.block_until_ready(fn(mats, v))
     # The fastest of the repeats: the least these launches can cost (a lower floor).
     t = float(np.min([common.timed(fn, mats, v)[1] for _ in range(max(repeats, 50))]))
@@ -198,7 +198,7 @@ def _chain_point(N: int, k: int, dtype, repeats: int, dependent: bool) -> dict:
             "loop_steps": count.loop_steps, "s": t}
 
 
-def measure_launch_costs(N: int, dtype, repeats: int, chain=(2, 4, 8, 16)) -> dict:
+def measure_launch_costs(N: int, dtype, repeats: int, chain=(2, 8, 16)) -> dict:
     """Fixed cost of a loop step and of a kernel on this device (module docstring): the
     least-squares fit s = kernels x s_per_kernel + loop_steps x s_per_loop_step over scans of
     N and 2 N steps with dependent and with independent products; the smaller per-kernel
