@@ -28,7 +28,13 @@ def _solver_flags(config: dict) -> str:
 
 
 def _device_flag(r: dict) -> str:
-    return " --device gpu" if r["machine"]["backend"] == "gpu" else ""
+    """--device gpu, and --cpus where the run was pinned to some of the machine's cores."""
+    m = r["machine"]
+    flag = " --device gpu" if m["backend"] == "gpu" else ""
+    cpus = m.get("cpus")
+    if cpus and m.get("cpu_count") and len(cpus) < m["cpu_count"]:
+        flag += " --cpus " + " ".join(str(c) for c in cpus)
+    return flag
 
 
 def _machine(m: dict) -> str:
