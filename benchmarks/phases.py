@@ -9,6 +9,13 @@ multipliers and slacks: the barrier Hessian H~ = H + D^T Sigma D, the Riccati fa
 measurement (with its costate scan).  A near-empty jitted call gives the dispatch cost.
 
     python -m benchmarks.phases --N 50 --dtype float64 --repeats 300      # JSON on stdout
+    python -m benchmarks.phases --profile 20    # also: the RTI step's kernels by kind (CPU)
+
+``--profile K`` traces K RTI steps with JAX's profiler (XLA's CPU runtime then emits one trace
+event per kernel) and sums the kernels' durations by kind (the instruction name without its
+numeric suffix: ``dot_general``, ``cholesky``, ``dynamic-slice_bitcast_fusion``, ...): calls
+and microseconds per step, and each kind's share of the kernel total.  Tracing slows every
+kernel, so the shares, not the absolute times, are the figures to read.
 
 Medians and minima over ``repeats`` calls, in microseconds; "per_stage" divides a sweep by N.
 """
@@ -34,9 +41,10 @@ def _times(fn, *args, repeats: int) -> dict:
     return {"median_us": 1e6 * float(np.median(out)), "min_us": 1e6 * float(np.min(out))}
 
 
-def run(N: int, dtype: str, repeats: int, warm_ticks: int = 10, solver=None) -> dict:
+def run(N: int, dtype: str, repeats: int, warm_ticks: int = 10, solver=None,
+        profile_steps: int = 0) -> dict:
     """The figures of the module docstring; ``solver``: a ``common.SolverConfig`` (default:
-    nmpc_jax's options)."""
+    nmpc_jax's options); ``profile_steps`` > 0 adds ``kernel_profile`` of the RTI step."""
     import jax
     import jax.numpy as jnp
 
@@ -86,6 +94,8 @@ def run(N: int, dtype: str, repeats: int, warm_ticks: int = 10, solver=None) -> 
         if name in ("factorize", "solve_vector", "forward"):
             t["per_stage_median_us"] = t["median_us"] / N
         out["ipm_pieces"][name] = t
+    if profile_steps:
+        out["kernel_profile"] = kernel_profile(phases["rti_step"][0], profile_steps)
     p = out["ipm_pieces"]
     # One IPM iteration makes one factorisation, one more vector pass, two forward passes, one
     # barrier Hessian and one measurement (qp.ipm._solve_qp's loop body).
@@ -96,6 +106,46 @@ def run(N: int, dtype: str, repeats: int, warm_ticks: int = 10, solver=None) -> 
     return out
 
 
+def kernel_profile(fn, steps: int, top: int = 25) -> dict:
+    """Kernel time of ``fn()`` by kind over ``steps`` traced calls (module docstring)."""
+    import collections
+    import glob
+    import gzip
+    import re
+    import tempfile
+
+    import jax
+
+    for _ in range(3):
+        jax.block_until_ready(fn())
+    with tempfile.TemporaryDirectory() as tmp:
+        with jax.profiler.trace(tmp):
+            for _ in range(steps):
+                jax.block_until_ready(fn())
+        files = glob.glob(os.path.join(tmp, "**", "*.trace.json.gz"), recursive=True)
+        if not files:
+            raise RuntimeError("the profiler wrote no trace")
+        with gzip.open(files[0]) as f:
+            events = json.load(f)["traceEvents"]
+    # Host-side events (Python frames, the executor, while loops that contain kernels) are
+    # not kernels; a kernel is an instruction of the compiled program.
+    skip = re.compile(r"^(\$|ThunkExecutor|PjitFunction|CommonPjRt|ParseArguments|end: |while$)")
+    time_us, calls = collections.Counter(), collections.Counter()
+    for e in events:
+        if e.get("ph") != "X":
+            continue
+        kind = re.sub(r"\.\d+$", "", e["name"])
+        if skip.match(kind):
+            continue
+        time_us[kind] += e["dur"]
+        calls[kind] += 1
+    total = sum(time_us.values())
+    kinds = [{"kind": k, "calls_per_step": calls[k] / steps, "us_per_step": t / steps,
+              "share": t / total if total else 0.0} for k, t in time_us.most_common(top)]
+    return {"steps": steps, "kernel_us_per_step_traced": total / steps,
+            "kernel_calls_per_step": sum(calls.values()) / steps, "kinds": kinds}
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--N", type=int, default=50)
@@ -103,15 +153,21 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--repeats", type=int, default=300)
     parser.add_argument("--device", choices=("cpu", "gpu"), default=None)
     parser.add_argument("--json", default=None, help="also write the figures to this file")
+    parser.add_argument("--profile", type=int, default=0, metavar="STEPS",
+                        help="also trace this many RTI steps and sum kernel time by kind (CPU)")
     args = parser.parse_args(argv)
     if args.N < 2 or args.repeats < 1:
         parser.error("--N must be >= 2 and --repeats >= 1")
     if args.device:
         os.environ["JAX_PLATFORMS"] = "cuda" if args.device == "gpu" else "cpu"
+    if args.profile:
+        # Before JAX starts: XLA's CPU runtime emits a trace event per kernel only when asked.
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                                   + " --xla_cpu_enable_xprof_traceme=true").strip()
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    out = run(args.N, args.dtype, args.repeats)
+    out = run(args.N, args.dtype, args.repeats, profile_steps=args.profile)
     text = json.dumps(out, indent=2)
     if args.json:
         with open(args.json, "w") as f:
