@@ -3,7 +3,8 @@
 For a batch of B robots (the ``throughput`` inputs: one warm closed-loop tick, perturbed state
 estimates) this measures, in one process:
 
-* the device's rates: memory bandwidth of a large elementwise kernel (read + write of
+* the device's rates (each from the fastest of the repeats, the best the device reaches):
+  memory bandwidth of a large elementwise kernel (read + write of
   ``bandwidth_mib`` MiB) and the FLOP rate of the batched small matrix products that dominate
   the Riccati recursion ((24 x 12) @ (12 x 24), B N of them at once);
 * the work of one robot-step: ``prepare``'s FLOPs from XLA's cost analysis of the compiled
@@ -64,11 +65,17 @@ def _median_time(fn, *args, repeats: int) -> float:
     return float(np.median([common.timed(fn, *args)[1] for _ in range(repeats)]))
 
 
+def _best_time(fn, *args, repeats: int) -> float:
+    """The fastest of the repeats: a device rate for a floor is the best one it reaches."""
+    jax.block_until_ready(fn(*args))
+    return float(np.min([common.timed(fn, *args)[1] for _ in range(repeats)]))
+
+
 def measure_bandwidth(mib: int, dtype, repeats: int) -> dict:
     """Bytes per second of y = a x + b over ``mib`` MiB (one read and one write per element)."""
     n = mib * 2**20 // jnp.dtype(dtype).itemsize
     x = jnp.ones((n,), dtype)
-    t = _median_time(jax.jit(lambda v: v * 1.0001 + 0.5), x, repeats=repeats)
+    t = _best_time(jax.jit(lambda v: v * 1.0001 + 0.5), x, repeats=repeats)
     return {"bytes": 2 * x.nbytes, "median_s": t, "bytes_per_s": 2 * x.nbytes / t}
 
 
@@ -79,7 +86,7 @@ def measure_matmul_rate(count: int, dtype, repeats: int) -> dict:
     b = jax.random.normal(key_b, (count, NX, NX + NU), dtype)
     fn = jax.jit(lambda p, q: jnp.einsum("kij,kjl->kil", p, q,
                                          precision=jax.lax.Precision.HIGHEST))
-    t = _median_time(fn, a, b, repeats=repeats)
+    t = _best_time(fn, a, b, repeats=repeats)
     flops = 2.0 * count * (NX + NU) * NX * (NX + NU)
     return {"count": count, "flops": flops, "median_s": t, "flops_per_s": flops / t}
 
@@ -94,7 +101,7 @@ def measure_sequential_step(N: int, dtype, repeats: int) -> dict:
     def sweep(mats, v):
         return jax.lax.scan(lambda c, a: (jnp.tanh(a @ c),) * 2, v, mats)
 
-    t = _median_time(jax.jit(sweep), m, x, repeats=max(repeats, 20))
+    t = _best_time(jax.jit(sweep), m, x, repeats=max(repeats, 20))
     return {"N": N, "median_s": t, "s_per_step": t / N}
 
 
