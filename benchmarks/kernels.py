@@ -3,7 +3,7 @@
 XLA runs a jitted program as a sequence of kernels (CPU: thunks; GPU: CUDA kernels and library
 calls), each with a fixed cost of its own whatever its arithmetic, and every step of a while loop
 (a ``lax.scan`` is one) adds the cost of its loop condition.  For one robot the RTI's kernels are
-tiny, so these fixed costs, not FLOPs, set its time.  This module counts them in the optimised
+tiny, so these fixed costs weigh as much as its FLOPs.  This module counts them in the optimised
 HLO of the compiled program and measures them on the device:
 
 * ``count_kernels(hlo_text)``: every instruction that is a kernel (fusions, dots, custom calls,
@@ -12,15 +12,16 @@ HLO of the compiled program and measures them on the device:
   while loops) kept as a tree, one count per execution of their body;
 * ``executed(count, trips)``: the totals for given executions of the data-dependent loops (the
   measured IPM / SQP iterations);
-* ``measure_launch_costs``: a ``lax.scan`` over N steps whose body is k dependent 12 x 12
-  matrix-vector products (each its own kernel), for several k; the least-squares line of the
-  time per step against the kernels per step (counted by ``count_kernels`` on that very program)
-  gives the fixed cost of a loop step (intercept) and of a kernel (slope).
+* ``measure_launch_costs``: scans of N and 2 N steps whose body makes k 12 x 12 matrix-vector
+  products, each using the previous one's result or all using the carry, for several k; the
+  least-squares fit of their fastest times against the kernels and loop steps each launches
+  (counted by ``count_kernels`` on that very program) gives the fixed cost of a kernel and of a
+  loop step.
 
-The launch floor of a program is loop steps x intercept + kernels x slope: what it would take if
-each of its kernels cost no more than a 12 x 12 matrix-vector product.  XLA's CPU runtime and a
-GPU stream run a program's kernels one after another (``benchmarks/README.md`` checks the CPU
-case: one core gives the same time as two), so fixed costs add up.
+The launch floor of a program is kernels x per-kernel cost + loop steps x per-step cost: what
+it would take if each of its kernels cost no more than a 12 x 12 matrix-vector product.  The
+smaller per-kernel cost of the dependent and the independent chains is used, so a runtime that
+overlaps independent kernels (XLA's CPU thread pool) still gets a lower bound.
 """
 
 from __future__ import annotations
@@ -115,15 +116,13 @@ def _count(computations: dict, name: str) -> KernelCount:
                 add(cond, n + 1)
                 out.loop_steps += n
             else:
-                step = KernelCount(name=body.name)
-                step.__dict__.update(kernels=body.kernels + cond.kernels,
-                                     loop_steps=body.loop_steps + cond.loop_steps + 1,
-                                     loops=body.loops + cond.loops,
-                                     by_opcode=dict(body.by_opcode))
+                by_opcode = dict(body.by_opcode)
                 for k, v in cond.by_opcode.items():
-                    step.by_opcode[k] = step.by_opcode.get(k, 0) + v
-                step.exit_kernels = cond.kernels
-                out.loops.append(step)
+                    by_opcode[k] = by_opcode.get(k, 0) + v
+                out.loops.append(KernelCount(
+                    kernels=body.kernels + cond.kernels,
+                    loop_steps=body.loop_steps + cond.loop_steps + 1, by_opcode=by_opcode,
+                    loops=body.loops + cond.loops, name=body.name, exit_kernels=cond.kernels))
             continue
         if op in ("call", "async-start"):
             target = re.search(r"(?:to_apply|calls)=%([\w.\-]+)", rest)
