@@ -14,8 +14,9 @@ velocity tracking + ZMP-margin penalty + fall penalty, all smooth in the traject
 Plants.
   mjx:   the MJX closed loop (``sim.make_rollout``) on trials sampled from the config's factors
          (pushes, friction, mass error, commands, gait) -- the real tuning;
-  srbd:  the NMPC on the SRBD plant (``closed_loop.simulate_srbd``): only the command and gait
-         factors apply (no pushes, friction or mass error); cheap, used for CI tests.
+  srbd:  the NMPC on the SRBD plant (``closed_loop.simulate_srbd``, flat ground): only the
+         command and gait factors apply (no pushes, friction, mass error or terrain; a warning
+         names those the config sets); cheap, used for CI tests.
 
 Gradient.  ``forward``: jax.jvp along each parameter direction (one batched forward-mode pass;
 works through the IPM's while loops, the implicit-midpoint Newton solves and MJX with its
@@ -42,6 +43,7 @@ import os
 import pathlib
 import sys
 import time
+import warnings
 from typing import Callable
 
 import jax
@@ -216,10 +218,30 @@ def mjx_loss(config, options: TuneOptions, objective=None):
     return loss, (trials, gens, controller)
 
 
+# The factors the SRBD plant applies; every other factor is an MJX plant effect.
+SRBD_FACTORS = ("gait", "command_vx", "command_vy", "command_yaw_rate")
+
+
+def srbd_ignored_factors(config) -> list[str]:
+    """The config's factors that the SRBD plant cannot apply (pushes, friction, mass error,
+    terrain) and that differ from their no-effect defaults or vary."""
+    from nmpc_jax.sweep import config as config_lib
+
+    defaults = {**config_lib.FACTORS, **config_lib.TERRAIN_FACTORS}
+    ignored = []
+    for name, spec in config.factors.items():
+        if name in SRBD_FACTORS:
+            continue
+        if spec["dist"] != "fixed" or spec["value"] != defaults[name][1]:
+            ignored.append(name)
+    return ignored
+
+
 def srbd_loss(config, options: TuneOptions, objective=None, rti_options=None):
     """(loss(theta, data), data): mean J of the NMPC on the SRBD plant over the training
     commands / gaits (``closed_loop.simulate_srbd``, flat ground, N = 50; ZMP margins of the
-    applied forces at the planned feet, CoM height, roll and pitch)."""
+    applied forces at the planned feet, CoM height, roll and pitch).  Factors it cannot apply
+    (``srbd_ignored_factors``) are named in a warning."""
     from nmpc_jax import closed_loop, rti, terrain
     from nmpc_jax.reference import gait as gait_lib
     from nmpc_jax.reference import generator
@@ -228,6 +250,11 @@ def srbd_loss(config, options: TuneOptions, objective=None, rti_options=None):
     from nmpc_jax.sweep import config as config_lib
     from nmpc_jax.sweep import outcomes, runner
 
+    ignored = srbd_ignored_factors(config)
+    if ignored:
+        warnings.warn(f"plant 'srbd' trains on flat ground without pushes, friction or mass "
+                      f"changes: the factors {ignored} are not applied (plant 'mjx' applies "
+                      f"them).", stacklevel=2)
     objective = outcomes.Objective() if objective is None else objective
     rti_options = rti.RTIOptions() if rti_options is None else rti_options
     n = ocp_lib.DEFAULT_HORIZON

@@ -11,6 +11,7 @@ import csv
 import json
 import math
 import pathlib
+import warnings
 
 import jax.numpy as jnp
 import numpy as np
@@ -39,7 +40,9 @@ def _config():
 def problem():
     cfg = _config()
     options, objective = tune.options_from_config(cfg)
-    step_fn, data = tune.training_problem(cfg, options, objective)
+    with warnings.catch_warnings():   # push_64's pushes on the SRBD plant, on purpose
+        warnings.simplefilter("ignore", UserWarning)
+        step_fn, data = tune.training_problem(cfg, options, objective)
     return cfg, options, objective, step_fn, data
 
 
@@ -229,3 +232,18 @@ def test_mjx_forward_gradient_matches_central_differences():
     fd = [(float(step_fn(theta + h * e, data)[0]) - float(step_fn(theta - h * e, data)[0]))
           / (2 * h) for e in np.eye(2)]
     np.testing.assert_allclose(np.asarray(grad), fd, rtol=3e-2)
+
+
+def test_srbd_plant_names_the_factors_it_does_not_apply():
+    cfg = _config()   # push_64: pushes (and the commands the SRBD plant does apply)
+    ignored = tune.srbd_ignored_factors(cfg)
+    assert "push_magnitude" in ignored and "command_vx" not in ignored
+    options, objective = tune.options_from_config(cfg)
+    with pytest.warns(UserWarning, match="push_magnitude"):
+        tune.srbd_loss(cfg, options, objective)
+    terrain = config_lib.load(ROOT / "configs" / "terrain_mix.toml")
+    assert "terrain" in tune.srbd_ignored_factors(terrain)
+    raw = json.loads(json.dumps(cfg.raw))
+    raw["factors"] = {"command_vx": {"dist": "uniform", "low": 0.05, "high": 0.15},
+                      "gait": "trot"}
+    assert tune.srbd_ignored_factors(config_lib.from_dict(raw, ROOT / "configs")) == []
