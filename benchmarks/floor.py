@@ -42,6 +42,7 @@ from nmpc_jax.types import NC, NU, NX, OCPData
 
 
 SWEEPS_PER_ITERATION = 5
+SINGLE_ROBOT_RATE_COUNT = 4096
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,15 +61,14 @@ class FloorConfig:
     single_robot_sqp: bool = True
 
 
-def _median_time(fn, *args, repeats: int) -> float:
+def _median_time(fn, *args, repeats: int, reduce=np.median) -> float:
     jax.block_until_ready(fn(*args))
-    return float(np.median([common.timed(fn, *args)[1] for _ in range(repeats)]))
+    return float(reduce([common.timed(fn, *args)[1] for _ in range(repeats)]))
 
 
 def _best_time(fn, *args, repeats: int) -> float:
     """The fastest of the repeats: a device rate for a floor is the best one it reaches."""
-    jax.block_until_ready(fn(*args))
-    return float(np.min([common.timed(fn, *args)[1] for _ in range(repeats)]))
+    return _median_time(fn, *args, repeats=repeats, reduce=np.min)
 
 
 def measure_bandwidth(mib: int, dtype, repeats: int) -> dict:
@@ -76,7 +76,7 @@ def measure_bandwidth(mib: int, dtype, repeats: int) -> dict:
     n = mib * 2**20 // jnp.dtype(dtype).itemsize
     x = jnp.ones((n,), dtype)
     t = _best_time(jax.jit(lambda v: v * 1.0001 + 0.5), x, repeats=repeats)
-    return {"bytes": 2 * x.nbytes, "median_s": t, "bytes_per_s": 2 * x.nbytes / t}
+    return {"bytes": 2 * x.nbytes, "best_s": t, "bytes_per_s": 2 * x.nbytes / t}
 
 
 def measure_matmul_rate(count: int, dtype, repeats: int) -> dict:
@@ -88,7 +88,7 @@ def measure_matmul_rate(count: int, dtype, repeats: int) -> dict:
                                          precision=jax.lax.Precision.HIGHEST))
     t = _best_time(fn, a, b, repeats=repeats)
     flops = 2.0 * count * (NX + NU) * NX * (NX + NU)
-    return {"count": count, "flops": flops, "median_s": t, "flops_per_s": flops / t}
+    return {"count": count, "flops": flops, "best_s": t, "flops_per_s": flops / t}
 
 
 def measure_sequential_step(N: int, dtype, repeats: int) -> dict:
@@ -102,7 +102,7 @@ def measure_sequential_step(N: int, dtype, repeats: int) -> dict:
         return jax.lax.scan(lambda c, a: (jnp.tanh(a @ c),) * 2, v, mats)
 
     t = _best_time(jax.jit(sweep), m, x, repeats=max(repeats, 20))
-    return {"N": N, "median_s": t, "s_per_step": t / N}
+    return {"N": N, "best_s": t, "s_per_step": t / N}
 
 
 def _cost(compiled, robots: int) -> dict:
@@ -243,9 +243,14 @@ def run(config: FloorConfig, progress: bool = True) -> dict:
     }
     if config.single_robot:
         note("single robot: kernels launched (compiled HLO) and their fixed costs")
+        # The best product rate of the device (enough products per call that the call's own
+        # overhead does not lower it): no kernel of one robot's program runs faster.
+        best = measure_matmul_rate(SINGLE_ROBOT_RATE_COUNT, dtype, config.repeats)
         result_row["single_robot"] = single_robot_floor(
-            loop, tick, rate_f, prep_cost["flops_per_robot"], iteration_work["flops_per_robot"],
-            config.repeats, sqp=config.single_robot_sqp, note=note)
+            loop, tick, best["flops_per_s"], prep_cost["flops_per_robot"],
+            iteration_work["flops_per_robot"], config.repeats, sqp=config.single_robot_sqp,
+            note=note)
+        result_row["single_robot"]["product_rate"] = best
     return common.report("floor", config, options, [result_row])
 
 
@@ -254,30 +259,32 @@ def single_robot_floor(loop, tick, flops_per_s: float, prepare_flops: float | No
                        note=lambda msg: None) -> dict:
     """One robot's RTI step and converged SQP on ``tick``: kernels launched and loop steps
     (``kernels.count_kernels`` of the compiled programs at the measured iterations), their least
-    fixed cost on this device (``kernels.measure_launch_costs``), the FLOP floor at the batched
-    product rate and the measured time.  Kernels run one after another, so a program takes at
+    fixed cost on this device (``kernels.measure_launch_costs``), the FLOP floor at the product
+    rate ``flops_per_s`` (the device's best: ``SINGLE_ROBOT_RATE_COUNT`` products per call) and
+    the measured time.  Kernels run one after another, so a program takes at
     least launch floor + FLOP floor."""
     options = loop.options
     note("  launch costs (scans of dependent and independent products)")
     costs = kernels.measure_launch_costs(loop.N, loop.dtype, repeats)
+    # Each program is compiled once; the same executable is run, timed and counted.
     note("  rti_step")
-    _, res = loop.rti_step(tick.ocp, tick.state, tick.x0, options=options)
-    t_rti = _median_time(lambda: loop.rti_step(tick.ocp, tick.state, tick.x0, options=options),
-                         repeats=max(repeats, 20))
+    args = (tick.ocp, tick.state, tick.x0)
+    step = loop.rti_step.lower(*args, options=options).compile()
+    _, res = step(*args)
+    t_rti = _median_time(step, *args, repeats=max(repeats, 20))
     qp_its = int(res.stats.iterations)
     programs = {
-        "rti_step": (kernels.program_counts(loop.rti_step, tick.ocp, tick.state, tick.x0,
-                                            options=options), [qp_its], 1, qp_its, t_rti),
+        "rti_step": (kernels.count_kernels(step.as_text()), [qp_its], 1, qp_its, t_rti),
     }
     if sqp:
         note("  sqp")
-        out_sqp = loop.sqp(tick.ocp, tick.x0, tick.state.trajectory, options=options)
-        t_sqp = _median_time(lambda: loop.sqp(tick.ocp, tick.x0, tick.state.trajectory,
-                                              options=options), repeats=max(repeats // 2, 5))
+        args = (tick.ocp, tick.x0, tick.state.trajectory)
+        solve = loop.sqp.lower(*args, options=options).compile()
+        out_sqp = solve(*args)
+        t_sqp = _median_time(solve, *args, repeats=max(repeats // 2, 5))
         sqp_its, sqp_qp_its = int(out_sqp.iterations), int(out_sqp.qp_iterations)
-        programs["sqp"] = (kernels.program_counts(loop.sqp, tick.ocp, tick.x0,
-                                                  tick.state.trajectory, options=options),
-                           [sqp_its, sqp_qp_its], sqp_its, sqp_qp_its, t_sqp)
+        programs["sqp"] = (kernels.count_kernels(solve.as_text()), [sqp_its, sqp_qp_its],
+                           sqp_its, sqp_qp_its, t_sqp)
     out = {"launch_costs": costs}
     for name, (count, trips, prepares, qp_iterations, measured) in programs.items():
         done = kernels.executed(count, trips)
@@ -316,8 +323,10 @@ def print_report(report: dict) -> None:
         single = r.get("single_robot")
         if single:
             c = single["launch_costs"]
+            rate = single.get("product_rate", {}).get("flops_per_s")
+            rate_text = "" if rate is None else f", products at {rate / 1e9:.1f} GFLOP/s"
             print(f"  one robot: {c['s_per_kernel'] * 1e6:.3f} us per kernel, "
-                  f"{c['s_per_loop_step'] * 1e6:.3f} us per loop step")
+                  f"{c['s_per_loop_step'] * 1e6:.3f} us per loop step{rate_text}")
             for name in ("rti_step", "sqp"):
                 if name not in single:
                     continue

@@ -169,8 +169,10 @@ def test_single_robot_floor_is_below_the_measured_time():
     loop.run(1, warmup=2, on_tick=lambda tick, record: last.update(tick=tick))
     tick = last["tick"]
     work = floor.qp_iteration_work(N, 8, state_constraints=SOLVER.options().qp.state_constraints)
-    # The device's best product rate at one robot's N products, and prepare's FLOPs from XLA.
-    rate = floor.measure_matmul_rate(N, np.float64, repeats=20)["flops_per_s"]
+    # The device's best product rate (at 4,096 products per call, so that the call overhead does
+    # not lower it: no kernel of one robot runs faster), and prepare's FLOPs from XLA.
+    rate = floor.measure_matmul_rate(floor.SINGLE_ROBOT_RATE_COUNT, np.float64,
+                                     repeats=20)["flops_per_s"]
     prepare = loop.prepare.lower(tick.ocp, tick.state, options=loop.options).compile()
     prepare_flops = floor._cost(prepare, 1)["flops_per_robot"]
     out = floor.single_robot_floor(loop, tick, rate, prepare_flops, work["flops_per_robot"],
