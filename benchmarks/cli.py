@@ -27,6 +27,9 @@ def _solver_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--riccati", choices=("sequential", "parallel"), default=None,
                    help="LQ sweeps of the IPM: sequential scans or associative (parallel-in-time) "
                         "scans")
+    g.add_argument("--kernel", choices=("auto", "xla", "native"), default=None,
+                   help="IPM implementation: auto (native C++ kernel on a CPU, XLA on a GPU), "
+                        "xla (XLA operations everywhere) or native (CPU only)")
 
 
 def _common_args(p: argparse.ArgumentParser) -> None:
@@ -149,6 +152,7 @@ def _solver_config(args):
         qp_tolerance=base.qp_tolerance if args.qp_tolerance is None else args.qp_tolerance,
         unroll=base.unroll if args.unroll is None else args.unroll,
         riccati=base.riccati if args.riccati is None else args.riccati,
+        kernel=base.kernel if args.kernel is None else args.kernel,
     )
 
 

@@ -193,6 +193,7 @@ class SolverConfig:
     qp_tolerance: float | None = rti.RTIOptions().qp.tolerance
     unroll: int = rti.RTIOptions().qp.unroll
     riccati: str = rti.RTIOptions().qp.riccati
+    kernel: str = rti.RTIOptions().qp.kernel
 
     def options(self) -> rti.RTIOptions:
         base = rti.RTIOptions()
@@ -200,7 +201,7 @@ class SolverConfig:
             base, newton_iterations=self.newton_iterations,
             qp=dataclasses.replace(base.qp, max_iterations=self.qp_max_iterations,
                                    tolerance=self.qp_tolerance, unroll=self.unroll,
-                                   riccati=self.riccati),
+                                   riccati=self.riccati, kernel=self.kernel),
         )
 
 

@@ -119,7 +119,8 @@ def _spawn(target: str, config: CompileConfig, cache_dir: str, device: str | Non
            "--closed-loop-ticks", str(config.closed_loop_ticks),
            "--newton-iterations", str(config.solver.newton_iterations),
            "--qp-max-iterations", str(config.solver.qp_max_iterations),
-           "--unroll", str(config.solver.unroll), "--riccati", config.solver.riccati]
+           "--unroll", str(config.solver.unroll), "--riccati", config.solver.riccati,
+           "--kernel", config.solver.kernel]
     if config.solver.qp_tolerance is not None:
         cmd += ["--qp-tolerance", repr(config.solver.qp_tolerance)]
     if device:

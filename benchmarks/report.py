@@ -21,7 +21,7 @@ def _solver_flags(config: dict) -> str:
     for field, flag in (("newton_iterations", "--newton-iterations"),
                         ("qp_max_iterations", "--qp-max-iterations"),
                         ("qp_tolerance", "--qp-tolerance"), ("unroll", "--unroll"),
-                        ("riccati", "--riccati")):
+                        ("riccati", "--riccati"), ("kernel", "--kernel")):
         if field in used and used[field] != getattr(base, field):
             flags.append(f"{flag} {used[field]}")
     return "".join(" " + f for f in flags)

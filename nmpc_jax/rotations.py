@@ -2,11 +2,29 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from nmpc_jax.types import Array
 
 
+def _jacobian_jvp(f):
+    """``f`` with a JVP that applies its Jacobian, formed once at the primal point, by a product."""
+    raw = f
+    f = jax.custom_jvp(f)
+
+    @f.defjvp
+    def _jvp(primals, tangents):
+        y = raw(*primals)
+        jacs = jax.jacfwd(raw, argnums=tuple(range(len(primals))))(*primals)
+        dy = sum(jnp.tensordot(j, t, axes=t.ndim) if t.ndim else j * t
+                 for j, t in zip(jacs, tangents))
+        return y, dy
+
+    return f
+
+
+@_jacobian_jvp
 def rotation_matrix(euler: Array) -> Array:
     """R = Rz(yaw) Ry(pitch) Rx(roll): maps CoM-frame vectors to the world frame.
 
@@ -65,6 +83,7 @@ def conjugate_euler_rates_matrix(euler: Array) -> Array:
     )
 
 
+@_jacobian_jvp
 def euler_rates_from_body_omega(euler: Array, omega_body: Array) -> Array:
     """Phi_dot = E'^{-1}(Phi) C omega, eq. (27), in closed form (valid away from |pitch| = pi/2).
 

@@ -18,19 +18,21 @@ No dense N (nx + nu) KKT matrix is ever formed.
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from nmpc_jax.precision import full_precision
-from nmpc_jax.qp import implicit, riccati, riccati_parallel
+from nmpc_jax.qp import implicit, native, riccati, riccati_parallel
 from nmpc_jax.qp.types import OCPQP, QPIterate, QPSolution
 from nmpc_jax.types import Array, SolverStats, Status
 
 _RUNNING = -1
 # The LQ sweeps of each Newton system: same signatures (factorize, solve_vector, forward).
 RICCATI_BACKENDS = implicit.LQ_BACKENDS
+KERNELS = ("auto", "xla", "native")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,6 +62,13 @@ class IPMOptions:
                             convergence test always use the full C, so a nonzero C under False
                             only makes the Newton steps inexact (slower convergence, never a
                             wrong SUCCESS).
+    kernel:                 "auto" (default): on a CPU, with ``riccati="sequential"``, the whole
+                            solve runs as one native call (``qp.native``: this algorithm in C++,
+                            several times faster than XLA's thousands of small kernels per
+                            iteration); elsewhere, and where the native kernel cannot be built
+                            (one warning), the XLA implementation below.  "xla": always XLA's.
+                            "native": the native kernel (CPU only; ValueError if unavailable).
+                            All give the same iterates to round-off.
     """
 
     max_iterations: int = 30
@@ -70,6 +79,7 @@ class IPMOptions:
     unroll: int = 1
     state_constraints: bool = True
     riccati: str = "sequential"
+    kernel: str = "auto"
 
     def __post_init__(self):
         if self.max_iterations < 1:
@@ -83,6 +93,11 @@ class IPMOptions:
         if self.riccati not in RICCATI_BACKENDS:
             raise ValueError(f"riccati must be one of {sorted(RICCATI_BACKENDS)}, got "
                              f"{self.riccati!r}.")
+        if self.kernel not in KERNELS:
+            raise ValueError(f"kernel must be one of {KERNELS}, got {self.kernel!r}.")
+        if self.kernel == "native" and self.riccati != "sequential":
+            raise ValueError("kernel='native' runs the sequential Riccati recursion; it cannot be "
+                             f"combined with riccati={self.riccati!r}.")
 
 
 def default_tolerance(dtype) -> float:
@@ -244,8 +259,36 @@ def initial_iterate(qp: OCPQP, warm_start: QPIterate | None, floor: float) -> QP
 
 
 def _solve_qp(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) -> QPSolution:
-    """The IPM iterations of ``solve_qp`` (differentiated implicitly there, never unrolled)."""
+    """The IPM of ``solve_qp`` by the kernel ``options.kernel`` selects (differentiated
+    implicitly there, never unrolled)."""
     _validate_qp(qp, warm_start)
+    kernel = options.kernel
+    if kernel == "auto":
+        kernel = "native" if options.riccati == "sequential" else "xla"
+        if kernel == "native" and not native.available():
+            native.warn_unavailable()
+            kernel = "xla"
+    if kernel == "xla":
+        return _solve_qp_xla(qp, warm_start, options)
+    native_solve = partial(
+        native.solve_qp, max_iterations=options.max_iterations,
+        tolerance=effective_tolerance(options.tolerance, qp.q.dtype),
+        fraction_to_boundary=options.fraction_to_boundary,
+        warm_start_floor=options.warm_start_floor,
+        infeasibility_threshold=options.infeasibility_threshold,
+        state_constraints=options.state_constraints,
+    )
+    if options.kernel == "native":
+        return native_solve(qp, warm_start)
+    # "auto": the native kernel where the program runs on a CPU, XLA's IPM elsewhere.
+    return jax.lax.platform_dependent(
+        qp, warm_start, cpu=native_solve,
+        default=lambda qp_, ws_: _solve_qp_xla(qp_, ws_, options),
+    )
+
+
+def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) -> QPSolution:
+    """The IPM iterations as XLA operations (any backend)."""
     dtype = qp.q.dtype
     tol = effective_tolerance(options.tolerance, dtype)
     tau = options.fraction_to_boundary

@@ -1,0 +1,655 @@
+// The interior-point method of nmpc_jax/qp/ipm.py (Mehrotra predictor-corrector with a Riccati
+// recursion) as one XLA FFI CPU kernel: the whole solve of one OCP QP in one call.
+//
+// Why: on a CPU, XLA runs the Python version as ~3,500 kernels per IPM iteration (a sequential
+// scan over the stages, dozens of sub-microsecond kernels per stage), and their launch costs, not
+// the arithmetic, set the time.  Here each stage is a few dense loops over row-major blocks.
+//
+// The algorithm, its order of operations and every test are those of ``ipm._solve_qp`` (read
+// that docstring for the equations); the two agree to round-off and in their iteration counts
+// (tests/test_qp_native.py).  Leading batch dimensions (jax.vmap, vmap_method="broadcast_all")
+// are looped over here: one robot's failure never touches another's result.
+//
+// Layout, per robot, row-major: Q (N+1, nx, nx), S (N, nu, nx), R (N, nu, nu), q (N+1, nx),
+// r (N, nu), A (N, nx, nx), B (N, nx, nu), b (N, nx), C (N, nc, nx), D (N, nc, nu), d (N, nc),
+// x0 (nx), warm start x (N+1, nx), u (N, nu), pi (N, nx), lam (N, nc), s (N, nc).
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr int32_t kRunning = -1;
+constexpr int32_t kSuccess = 0;
+constexpr int32_t kMaxIterations = 1;
+constexpr int32_t kNonfinite = 2;
+constexpr int32_t kNotPositiveDefinite = 3;
+constexpr int32_t kInfeasible = 4;
+
+// NaN-propagating max / min, as jnp.max / jnp.minimum.
+template <typename T>
+inline T nmax(T a, T b) {
+  if (std::isnan(a)) return a;
+  if (std::isnan(b)) return b;
+  return a > b ? a : b;
+}
+template <typename T>
+inline T nmin(T a, T b) {
+  if (std::isnan(a)) return a;
+  if (std::isnan(b)) return b;
+  return a < b ? a : b;
+}
+
+template <typename T>
+T amax_abs(const T* a, int64_t n) {
+  T m = 0;
+  for (int64_t i = 0; i < n; ++i) m = nmax(m, std::abs(a[i]));
+  return m;
+}
+
+template <typename T>
+bool all_finite(const T* a, int64_t n) {
+  for (int64_t i = 0; i < n; ++i)
+    if (!std::isfinite(a[i])) return false;
+  return true;
+}
+
+template <typename T>
+inline T dot(const T* __restrict__ a, const T* __restrict__ b, int64_t n) {
+  T acc = 0;
+#pragma omp simd reduction(+ : acc)
+  for (int64_t j = 0; j < n; ++j) acc += a[j] * b[j];
+  return acc;
+}
+
+// y (m) = A (m x n) v (+ y if accumulate)
+template <typename T>
+inline void mv(const T* __restrict__ A, const T* __restrict__ v, T* __restrict__ y, int64_t m,
+               int64_t n, bool accumulate) {
+  for (int64_t i = 0; i < m; ++i) y[i] = (accumulate ? y[i] : T(0)) + dot(A + i * n, v, n);
+}
+
+// y (n) += A^T v,  A (m x n)
+template <typename T>
+inline void mtv_add(const T* __restrict__ A, const T* __restrict__ v, T* __restrict__ y,
+                    int64_t m, int64_t n) {
+  for (int64_t i = 0; i < m; ++i) {
+    const T a = v[i];
+    const T* row = A + i * n;
+#pragma omp simd
+    for (int64_t j = 0; j < n; ++j) y[j] += a * row[j];
+  }
+}
+
+// C (m x n, row stride ldc) = [C +] alpha op(A) B, op(A) = A (m x k, stride lda) or, with
+// TransA, A^T for A (k x m).  Blocks of MR x W outputs are accumulated in registers (the
+// per-stage matrices are 12-24 wide: accumulating into memory rows instead makes every step
+// wait for the previous store); the edges take the plain loop.
+template <typename T, bool TransA>
+void gemm(int64_t m, int64_t n, int64_t k, T alpha, const T* __restrict__ A, int64_t lda,
+          const T* __restrict__ B, int64_t ldb, T* __restrict__ C, int64_t ldc,
+          bool accumulate) {
+  constexpr int64_t W = 32 / sizeof(T);
+  constexpr int64_t MR = 4;
+  auto a_at = [&](int64_t i, int64_t l) { return TransA ? A[l * lda + i] : A[i * lda + l]; };
+  const int64_t m_full = m - m % MR, n_full = n - n % W;
+  for (int64_t i0 = 0; i0 < m_full; i0 += MR) {
+    for (int64_t j0 = 0; j0 < n_full; j0 += W) {
+      T acc[MR][W] = {};
+      for (int64_t l = 0; l < k; ++l) {
+        const T* brow = B + l * ldb + j0;
+        for (int64_t r = 0; r < MR; ++r) {
+          const T a = a_at(i0 + r, l);
+#pragma omp simd
+          for (int64_t j = 0; j < W; ++j) acc[r][j] += a * brow[j];
+        }
+      }
+      for (int64_t r = 0; r < MR; ++r) {
+        T* crow = C + (i0 + r) * ldc + j0;
+#pragma omp simd
+        for (int64_t j = 0; j < W; ++j)
+          crow[j] = (accumulate ? crow[j] : T(0)) + alpha * acc[r][j];
+      }
+    }
+  }
+  // Edges: rows m_full.. (all columns) and columns n_full.. (rows below m_full).
+  auto edge = [&](int64_t i, int64_t j) {
+    T acc = 0;
+    for (int64_t l = 0; l < k; ++l) acc += a_at(i, l) * B[l * ldb + j];
+    T* c = C + i * ldc + j;
+    *c = (accumulate ? *c : T(0)) + alpha * acc;
+  };
+  for (int64_t i = 0; i < m_full; ++i)
+    for (int64_t j = n_full; j < n; ++j) edge(i, j);
+  for (int64_t i = m_full; i < m; ++i)
+    for (int64_t j = 0; j < n; ++j) edge(i, j);
+}
+
+// Largest alpha in (0, 1] with v + alpha dv >= 0 (``ipm.max_step_to_boundary``).
+template <typename T>
+T max_step(const T* v, const T* dv, int64_t n) {
+  if (n == 0) return T(1);
+  T m = std::numeric_limits<T>::infinity();
+  for (int64_t i = 0; i < n; ++i) {
+    m = nmin(m, dv[i] < 0 ? -v[i] / dv[i] : std::numeric_limits<T>::infinity());
+  }
+  return nmin(T(1), m);
+}
+
+template <typename T>
+struct Problem {
+  int64_t N, nx, nu, nc, n;
+  const T *Q, *S, *R, *q, *r, *A, *B, *b, *C, *D, *d, *x0;
+};
+
+template <typename T>
+struct Iterate {
+  std::vector<T> x, u, pi, lam, s;
+  void resize(int64_t N, int64_t nx, int64_t nu, int64_t nc) {
+    x.resize((N + 1) * nx); u.resize(N * nu); pi.resize(N * nx); lam.resize(N * nc);
+    s.resize(N * nc);
+  }
+};
+
+template <typename T>
+struct Solver {
+  const Problem<T>& p;
+  // Stacked blocks: H (N, n, n), g (N, n), M (N, nx, n), G (N, nc, n).
+  std::vector<T> H, g, M, G;
+  // Residuals of the current iterate: r_dyn (N, nx), r_c (N, nc), grad (N, n), grad_n (nx).
+  std::vector<T> r_dyn, r_c, grad, grad_n;
+  // Riccati factor: P (N+1, nx, nx), L_inv (N, nu, nu), [K k] (N, nu, nx + 1); p (N+1, nx).
+  std::vector<T> P, Linv, Kk, pv;
+  // Work: H~ (N, n, n), step gradient (N, n), directions, scratch.
+  std::vector<T> Ht, hg, dx, du, ds, dlam, ds_aff, dlam_aff, target, w;
+  std::vector<T> PM, Z, zv, Y, Wk, U, tmp, L, Gs;
+
+  explicit Solver(const Problem<T>& prob) : p(prob) {
+    const int64_t N = p.N, nx = p.nx, nu = p.nu, nc = p.nc, n = p.n;
+    H.assign(N * n * n, 0); g.resize(N * n); M.resize(N * nx * n); G.resize(N * nc * n);
+    for (int64_t k = 0; k < N; ++k) {
+      T* Hk = &H[k * n * n];
+      for (int64_t i = 0; i < nx; ++i)
+        for (int64_t j = 0; j < nx; ++j) Hk[i * n + j] = p.Q[(k * nx + i) * nx + j];
+      for (int64_t i = 0; i < nu; ++i)
+        for (int64_t j = 0; j < nx; ++j) {
+          const T sv = p.S[(k * nu + i) * nx + j];
+          Hk[(nx + i) * n + j] = sv;
+          Hk[j * n + nx + i] = sv;
+        }
+      for (int64_t i = 0; i < nu; ++i)
+        for (int64_t j = 0; j < nu; ++j) Hk[(nx + i) * n + nx + j] = p.R[(k * nu + i) * nu + j];
+      for (int64_t i = 0; i < nx; ++i) g[k * n + i] = p.q[k * nx + i];
+      for (int64_t i = 0; i < nu; ++i) g[k * n + nx + i] = p.r[k * nu + i];
+      for (int64_t i = 0; i < nx; ++i) {
+        for (int64_t j = 0; j < nx; ++j) M[(k * nx + i) * n + j] = p.A[(k * nx + i) * nx + j];
+        for (int64_t j = 0; j < nu; ++j) M[(k * nx + i) * n + nx + j] = p.B[(k * nx + i) * nu + j];
+      }
+      for (int64_t i = 0; i < nc; ++i) {
+        for (int64_t j = 0; j < nx; ++j) G[(k * nc + i) * n + j] = p.C[(k * nc + i) * nx + j];
+        for (int64_t j = 0; j < nu; ++j) G[(k * nc + i) * n + nx + j] = p.D[(k * nc + i) * nu + j];
+      }
+    }
+    r_dyn.resize(N * nx); r_c.resize(N * nc); grad.resize(N * n); grad_n.resize(nx);
+    P.resize((N + 1) * nx * nx); Linv.resize(N * nu * nu); Kk.resize(N * nu * (nx + 1));
+    pv.resize((N + 1) * nx);
+    Ht.resize(N * n * n); hg.resize(N * n); dx.resize((N + 1) * nx); du.resize(N * nu);
+    ds.resize(N * nc); dlam.resize(N * nc); ds_aff.resize(N * nc); dlam_aff.resize(N * nc);
+    target.resize(N * nc); w.resize(N * nc);
+    PM.resize(nx * n); Z.resize(n * n); zv.resize(n); Y.resize(nu * (nx + 1));
+    Wk.resize(nu * (nx + 1)); U.resize(nx * (nx + 1)); tmp.resize(std::max(n, nx) + 1);
+    L.resize(nu * nu); Gs.resize(nc * n);
+  }
+
+  // ``ipm._measure``: residuals of ``it``, its costates written into it.pi, and the statistics
+  // (primal, dual, complementarity).
+  void measure(Iterate<T>& it, T stats[3]) {
+    const int64_t N = p.N, nx = p.nx, nu = p.nu, nc = p.nc, n = p.n;
+    T* z = tmp.data();
+    T primal = 0, comp = 0;
+    for (int64_t k = 0; k < N; ++k) {
+      for (int64_t i = 0; i < nx; ++i) z[i] = it.x[k * nx + i];
+      for (int64_t i = 0; i < nu; ++i) z[nx + i] = it.u[k * nu + i];
+      T* rd = &r_dyn[k * nx];
+      mv(&M[k * nx * n], z, rd, nx, n, false);
+      for (int64_t i = 0; i < nx; ++i) {
+        rd[i] += p.b[k * nx + i] - it.x[(k + 1) * nx + i];
+        primal = nmax(primal, std::abs(rd[i]));
+      }
+      T* rc = &r_c[k * nc];
+      mv(&G[k * nc * n], z, rc, nc, n, false);
+      for (int64_t i = 0; i < nc; ++i) rc[i] += p.d[k * nc + i] - it.s[k * nc + i];
+      T* gr = &grad[k * n];
+      mv(&H[k * n * n], z, gr, n, n, false);
+      for (int64_t i = 0; i < n; ++i) gr[i] += g[k * n + i];
+    }
+    if (N * nc) {
+      for (int64_t i = 0; i < N * nc; ++i) {
+        primal = nmax(primal, std::abs(r_c[i]));
+        comp = nmax(comp, it.s[i] * it.lam[i]);
+      }
+    }
+    const T* QN = p.Q + N * nx * nx;
+    mv(QN, &it.x[N * nx], grad_n.data(), nx, nx, false);
+    for (int64_t i = 0; i < nx; ++i) grad_n[i] += p.q[N * nx + i];
+    // Costates: pi_{N-1} = grad_n, pi_{k-1} = grad_x,k - C_k^T lam_k + A_k^T pi_k.
+    for (int64_t i = 0; i < nx; ++i) it.pi[(N - 1) * nx + i] = grad_n[i];
+    for (int64_t k = N - 1; k >= 1; --k) {
+      T* out = &it.pi[(k - 1) * nx];
+      for (int64_t i = 0; i < nx; ++i) out[i] = grad[k * n + i];
+      for (int64_t c = 0; c < nc; ++c) {
+        const T l = -it.lam[k * nc + c];
+        const T* row = p.C + (k * nc + c) * nx;
+        for (int64_t i = 0; i < nx; ++i) out[i] += l * row[i];
+      }
+      mtv_add(p.A + k * nx * nx, &it.pi[k * nx], out, nx, nx);
+    }
+    // Stationarity in u: grad_u + B^T pi - D^T lam.
+    T dual = 0;
+    T* su = tmp.data();
+    for (int64_t k = 0; k < N; ++k) {
+      for (int64_t i = 0; i < nu; ++i) su[i] = grad[k * n + nx + i];
+      mtv_add(p.B + k * nx * nu, &it.pi[k * nx], su, nx, nu);
+      for (int64_t c = 0; c < nc; ++c) {
+        const T l = -it.lam[k * nc + c];
+        const T* row = p.D + (k * nc + c) * nu;
+        for (int64_t i = 0; i < nu; ++i) su[i] += l * row[i];
+      }
+      for (int64_t i = 0; i < nu; ++i) dual = nmax(dual, std::abs(su[i]));
+    }
+    stats[0] = primal;
+    stats[1] = dual;
+    stats[2] = comp;
+  }
+
+  // hg = grad + G^T ((lam r_c - target) / s)   (``step_gradient``; target nullptr means 0).
+  void step_gradient(const Iterate<T>& it, const T* tgt) {
+    const int64_t N = p.N, nc = p.nc, n = p.n;
+    for (int64_t i = 0; i < N * n; ++i) hg[i] = grad[i];
+    for (int64_t k = 0; k < N; ++k)
+      for (int64_t c = 0; c < nc; ++c) {
+        const int64_t j = k * nc + c;
+        const T wj = (it.lam[j] * r_c[j] - (tgt ? tgt[j] : T(0))) / it.s[j];
+        const T* row = &G[j * n];
+        T* out = &hg[k * n];
+        for (int64_t i = 0; i < n; ++i) out[i] += wj * row[i];
+      }
+  }
+
+  // ``riccati.factorize`` on (Ht, hg, Q_N, grad_n, M, r_dyn): P, L_inv, [K k] and p.
+  void factorize() {
+    const int64_t N = p.N, nx = p.nx, nu = p.nu, n = p.n, w1 = nx + 1;
+    const T* QN = p.Q + N * nx * nx;
+    std::copy(QN, QN + nx * nx, &P[N * nx * nx]);
+    std::copy(grad_n.begin(), grad_n.end(), &pv[N * nx]);
+    T* Pb = tmp.data();
+    for (int64_t k = N - 1; k >= 0; --k) {
+      const T* Pn = &P[(k + 1) * nx * nx];
+      const T* pn = &pv[(k + 1) * nx];
+      const T* Mk = &M[k * nx * n];
+      // Z = H~_k + M_k^T (P M_k)
+      gemm<T, false>(nx, n, nx, T(1), Pn, nx, Mk, n, PM.data(), n, false);
+      const T* Hk = &Ht[k * n * n];
+      std::copy(Hk, Hk + n * n, Z.begin());
+      gemm<T, true>(n, n, nx, T(1), Mk, n, PM.data(), n, Z.data(), n, true);
+      // z = h_k + M_k^T (P b_k + p)
+      mv(Pn, &r_dyn[k * nx], Pb, nx, nx, false);
+      for (int64_t i = 0; i < nx; ++i) Pb[i] += pn[i];
+      for (int64_t i = 0; i < n; ++i) zv[i] = hg[k * n + i];
+      mtv_add(Mk, Pb, zv.data(), nx, n);
+      // sym(Z_uu) = L L^T (Cholesky, lower); a non-positive pivot makes the factor NaN, as
+      // jnp.linalg.cholesky does.
+      bool pd = true;
+      for (int64_t j = 0; j < nu && pd; ++j) {
+        for (int64_t i = j; i < nu; ++i) {
+          T acc = T(0.5) * (Z[(nx + i) * n + nx + j] + Z[(nx + j) * n + nx + i]);
+          for (int64_t l = 0; l < j; ++l) acc -= L[i * nu + l] * L[j * nu + l];
+          if (i == j) {
+            if (!(acc > 0)) { pd = false; break; }
+            L[j * nu + j] = std::sqrt(acc);
+          } else {
+            L[i * nu + j] = acc / L[j * nu + j];
+          }
+        }
+      }
+      T* Li = &Linv[k * nu * nu];
+      std::fill(Li, Li + nu * nu, pd ? T(0) : std::numeric_limits<T>::quiet_NaN());
+      if (pd) {
+        // L^{-1}, lower triangular, column by column.
+        for (int64_t j = 0; j < nu; ++j) {
+          Li[j * nu + j] = T(1) / L[j * nu + j];
+          for (int64_t i = j + 1; i < nu; ++i) {
+            T acc = 0;
+            for (int64_t l = j; l < i; ++l) acc -= L[i * nu + l] * Li[l * nu + j];
+            Li[i * nu + j] = acc / L[i * nu + i];
+          }
+        }
+      }
+      // Y = L^{-1} [Z_ux z_u]  (nu x (nx + 1)), [K k] = -L^{-T} Y.
+      for (int64_t i = 0; i < nu; ++i) {
+        std::copy(&Z[(nx + i) * n], &Z[(nx + i) * n] + nx, &Wk[i * w1]);
+        Wk[i * w1 + nx] = zv[nx + i];
+      }
+      gemm<T, false>(nu, w1, nu, T(1), Li, nu, Wk.data(), w1, Y.data(), w1, false);
+      gemm<T, true>(nu, w1, nu, T(-1), Li, nu, Y.data(), w1, &Kk[k * nu * w1], w1, false);
+      // [P p] = [Z_xx z_x] - Y_x^T Y, P symmetrised.
+      for (int64_t i = 0; i < nx; ++i) {
+        std::copy(&Z[i * n], &Z[i * n] + nx, &U[i * w1]);
+        U[i * w1 + nx] = zv[i];
+      }
+      gemm<T, true>(nx, w1, nu, T(-1), Y.data(), w1, Y.data(), w1, U.data(), w1, true);
+      T* Pk = &P[k * nx * nx];
+      T* pk = &pv[k * nx];
+      for (int64_t i = 0; i < nx; ++i) {
+        pk[i] = U[i * w1 + nx];
+        for (int64_t j = 0; j < nx; ++j)
+          Pk[i * nx + j] = T(0.5) * (U[i * w1 + j] + U[j * w1 + i]);
+      }
+    }
+  }
+
+  // ``riccati.solve_vector`` for the gradient hg (q_N = grad_n, b = r_dyn), reusing the factor:
+  // new p and the feed-forward column k of [K k].
+  void solve_vector() {
+    const int64_t N = p.N, nx = p.nx, nu = p.nu, n = p.n, w1 = nx + 1;
+    std::copy(grad_n.begin(), grad_n.end(), &pv[N * nx]);
+    T* Pb = tmp.data();
+    T* y = Y.data();
+    for (int64_t k = N - 1; k >= 0; --k) {
+      const T* Pn = &P[(k + 1) * nx * nx];
+      mv(Pn, &r_dyn[k * nx], Pb, nx, nx, false);
+      for (int64_t i = 0; i < nx; ++i) Pb[i] += pv[(k + 1) * nx + i];
+      for (int64_t i = 0; i < n; ++i) zv[i] = hg[k * n + i];
+      mtv_add(&M[k * nx * n], Pb, zv.data(), nx, n);
+      // p = z_x + K^T z_u
+      T* pk = &pv[k * nx];
+      const T* Kb = &Kk[k * nu * w1];
+      for (int64_t i = 0; i < nx; ++i) pk[i] = zv[i];
+      for (int64_t l = 0; l < nu; ++l) {
+        const T a = zv[nx + l];
+        for (int64_t i = 0; i < nx; ++i) pk[i] += a * Kb[l * w1 + i];
+      }
+      // k = -L^{-T} (L^{-1} z_u)
+      const T* Li = &Linv[k * nu * nu];
+      mv(Li, &zv[nx], y, nu, nu, false);
+      T* kk = &Kk[k * nu * w1];
+      for (int64_t i = 0; i < nu; ++i) kk[i * w1 + nx] = 0;
+      for (int64_t l = 0; l < nu; ++l) {
+        const T a = -y[l];
+        for (int64_t i = 0; i <= l; ++i) kk[i * w1 + nx] += a * Li[l * nu + i];
+      }
+    }
+  }
+
+  // ``riccati.forward`` from dx_0 = 0, then ``slack_step``: dx, du, ds, dlam for ``tgt``.
+  void forward_and_slacks(const Iterate<T>& it, const T* tgt, T* ds_out, T* dlam_out) {
+    const int64_t N = p.N, nx = p.nx, nu = p.nu, nc = p.nc, n = p.n;
+    std::fill(dx.begin(), dx.begin() + nx, T(0));
+    T* z = tmp.data();
+    for (int64_t k = 0; k < N; ++k) {
+      T* uk = &du[k * nu];
+      const T* Kb = &Kk[k * nu * (nx + 1)];
+      for (int64_t i = 0; i < nu; ++i)
+        uk[i] = dot(Kb + i * (nx + 1), &dx[k * nx], nx) + Kb[i * (nx + 1) + nx];
+      for (int64_t i = 0; i < nx; ++i) z[i] = dx[k * nx + i];
+      for (int64_t i = 0; i < nu; ++i) z[nx + i] = uk[i];
+      T* xn = &dx[(k + 1) * nx];
+      mv(&M[k * nx * n], z, xn, nx, n, false);
+      for (int64_t i = 0; i < nx; ++i) xn[i] += r_dyn[k * nx + i];
+      // ds = G dz + r_c;  dlam = (target - s lam - lam ds) / s
+      for (int64_t c = 0; c < nc; ++c) {
+        const int64_t j = k * nc + c;
+        const T* row = &G[j * n];
+        T acc = 0;
+        for (int64_t i = 0; i < n; ++i) acc += row[i] * z[i];
+        const T dsj = acc + r_c[j];
+        ds_out[j] = dsj;
+        dlam_out[j] = ((tgt ? tgt[j] : T(0)) - it.s[j] * it.lam[j] - it.lam[j] * dsj) / it.s[j];
+      }
+    }
+  }
+};
+
+struct Options {
+  int64_t max_iterations;
+  double tol, tau, floor, threshold;
+  bool state_constraints, warm;
+};
+
+template <typename T>
+void solve_one(const Problem<T>& p, const T* ws_x, const T* ws_u, const T* ws_pi,
+               const T* ws_lam, const T* ws_s, const Options& o, T* out_x, T* out_u, T* out_pi,
+               T* out_lam, T* out_s, int32_t* out_status, int32_t* out_iterations,
+               T* out_stats) {
+  const int64_t N = p.N, nx = p.nx, nu = p.nu, nc = p.nc, n = p.n;
+  const int64_t nct = N * nc;
+  const T tol = static_cast<T>(o.tol), tau = static_cast<T>(o.tau);
+  // ``_scales``
+  const T primal_scale =
+      nmax(T(1), nmax(nmax(amax_abs(p.b, N * nx), amax_abs(p.d, nct)), amax_abs(p.x0, nx)));
+  const T dual_scale = nmax(T(1), nmax(amax_abs(p.q, (N + 1) * nx), amax_abs(p.r, N * nu)));
+  const T mu_scale = nmax(primal_scale, dual_scale);
+  const T denom = static_cast<T>(std::max<int64_t>(nct, 1));
+
+  Solver<T> sv(p);
+  bool data_ok = all_finite(p.Q, (N + 1) * nx * nx) && all_finite(p.S, N * nu * nx) &&
+                 all_finite(p.R, N * nu * nu) && all_finite(p.q, (N + 1) * nx) &&
+                 all_finite(p.r, N * nu) && all_finite(p.A, N * nx * nx) &&
+                 all_finite(p.B, N * nx * nu) && all_finite(p.b, N * nx) &&
+                 all_finite(p.C, N * nc * nx) && all_finite(p.D, N * nc * nu) &&
+                 all_finite(p.d, nct) && all_finite(p.x0, nx);
+  if (o.warm)
+    data_ok = data_ok && all_finite(ws_x, (N + 1) * nx) && all_finite(ws_u, N * nu) &&
+              all_finite(ws_pi, N * nx) && all_finite(ws_lam, nct) && all_finite(ws_s, nct);
+
+  // ``initial_iterate``
+  Iterate<T> it;
+  it.resize(N, nx, nu, nc);
+  if (!o.warm) {
+    std::fill(it.x.begin(), it.x.end(), T(0));
+    std::copy(p.x0, p.x0 + nx, it.x.begin());
+    std::fill(it.u.begin(), it.u.end(), T(0));
+    std::fill(it.pi.begin(), it.pi.end(), T(0));
+    std::fill(it.lam.begin(), it.lam.end(), T(1));
+  } else {
+    std::copy(ws_x, ws_x + (N + 1) * nx, it.x.begin());
+    std::copy(p.x0, p.x0 + nx, it.x.begin());
+    std::copy(ws_u, ws_u + N * nu, it.u.begin());
+    std::copy(ws_pi, ws_pi + N * nx, it.pi.begin());
+    const T lam_floor = static_cast<T>(o.floor) * dual_scale;
+    for (int64_t i = 0; i < nct; ++i) it.lam[i] = nmax(ws_lam[i], lam_floor);
+  }
+  {
+    const T s_floor = static_cast<T>(o.floor) * primal_scale;
+    for (int64_t k = 0; k < N; ++k)
+      for (int64_t c = 0; c < nc; ++c) {
+        const int64_t j = k * nc + c;
+        T acc = p.d[j];
+        const T* crow = p.C + j * nx;
+        const T* drow = p.D + j * nu;
+        T cx = 0, du = 0;
+        for (int64_t i = 0; i < nx; ++i) cx += crow[i] * it.x[k * nx + i];
+        for (int64_t i = 0; i < nu; ++i) du += drow[i] * it.u[k * nu + i];
+        acc = cx + du + acc;
+        it.s[j] = o.warm ? nmax(nmax(acc, ws_s[j]), s_floor) : nmax(acc, T(1));
+      }
+  }
+  if (!data_ok) {
+    for (auto* v : {&it.x, &it.u, &it.pi, &it.lam, &it.s}) std::fill(v->begin(), v->end(), T(0));
+  }
+
+  auto converged = [&](const T st[3]) {
+    return st[0] <= tol * primal_scale && st[1] <= tol * dual_scale && st[2] <= tol * mu_scale;
+  };
+
+  T stats[3];
+  sv.measure(it, stats);
+  int32_t status = !data_ok ? kNonfinite : (converged(stats) ? kSuccess : kRunning);
+  int32_t k_it = 0;
+  Iterate<T> nw;
+  nw.resize(N, nx, nu, nc);
+  while (status == kRunning) {
+    // H~ = H + G^T Sigma G (inputs block only without state constraints).
+    std::copy(sv.H.begin(), sv.H.end(), sv.Ht.begin());
+    const int64_t lo = o.state_constraints ? 0 : nx;
+    for (int64_t k = 0; k < N && nc; ++k) {
+      for (int64_t c = 0; c < nc; ++c) {
+        const int64_t j = k * nc + c;
+        const T sig = it.lam[j] / it.s[j];
+        for (int64_t a = 0; a < n; ++a) sv.Gs[c * n + a] = sig * sv.G[j * n + a];
+      }
+      gemm<T, true>(n - lo, n - lo, nc, T(1), &sv.G[k * nc * n + lo], n, sv.Gs.data() + lo, n,
+                    &sv.Ht[k * n * n + lo * n + lo], n, true);
+    }
+    T mu = 0;
+    for (int64_t i = 0; i < nct; ++i) mu += it.s[i] * it.lam[i];
+    mu /= denom;
+
+    // Predictor (target 0), the factorisation fused with its vector pass.
+    sv.step_gradient(it, nullptr);
+    sv.factorize();
+    sv.forward_and_slacks(it, nullptr, sv.ds_aff.data(), sv.dlam_aff.data());
+    const T alpha_aff = nmin(max_step(it.s.data(), sv.ds_aff.data(), nct),
+                             max_step(it.lam.data(), sv.dlam_aff.data(), nct));
+    T mu_aff = 0;
+    for (int64_t i = 0; i < nct; ++i)
+      mu_aff += (it.s[i] + alpha_aff * sv.ds_aff[i]) * (it.lam[i] + alpha_aff * sv.dlam_aff[i]);
+    mu_aff /= denom;
+    T ratio = mu_aff / nmax(mu, std::numeric_limits<T>::min());
+    T sigma = ratio * ratio * ratio;
+    if (!std::isnan(sigma)) sigma = std::min(T(1), std::max(T(0), sigma));
+
+    // Corrector: same factorisation.
+    const T mu_target = nmax(sigma * mu, static_cast<T>(0.1 * o.tol) * mu_scale);
+    for (int64_t i = 0; i < nct; ++i) sv.target[i] = mu_target - sv.ds_aff[i] * sv.dlam_aff[i];
+    sv.step_gradient(it, sv.target.data());
+    sv.solve_vector();
+    sv.forward_and_slacks(it, sv.target.data(), sv.ds.data(), sv.dlam.data());
+    const T alpha = nmin(T(1), tau * nmin(max_step(it.s.data(), sv.ds.data(), nct),
+                                          max_step(it.lam.data(), sv.dlam.data(), nct)));
+
+    for (int64_t i = 0; i < (N + 1) * nx; ++i) nw.x[i] = it.x[i] + alpha * sv.dx[i];
+    for (int64_t i = 0; i < N * nu; ++i) nw.u[i] = it.u[i] + alpha * sv.du[i];
+    nw.pi = it.pi;
+    for (int64_t i = 0; i < nct; ++i) {
+      nw.lam[i] = it.lam[i] + alpha * sv.dlam[i];
+      nw.s[i] = it.s[i] + alpha * sv.ds[i];
+    }
+    const bool factor_ok = all_finite(sv.Linv.data(), N * nu * nu);
+    const bool new_ok = all_finite(nw.x.data(), nw.x.size()) &&
+                        all_finite(nw.u.data(), nw.u.size()) &&
+                        all_finite(nw.pi.data(), nw.pi.size()) &&
+                        all_finite(nw.lam.data(), nw.lam.size()) &&
+                        all_finite(nw.s.data(), nw.s.size());
+    bool diverged = false;
+    if (nct) {
+      T lmax = -std::numeric_limits<T>::infinity(), smax = lmax;
+      for (int64_t i = 0; i < nct; ++i) {
+        lmax = nmax(lmax, nw.lam[i]);
+        smax = nmax(smax, nw.s[i]);
+      }
+      diverged = (lmax > static_cast<T>(o.threshold) * dual_scale) ||
+                 (smax > static_cast<T>(o.threshold) * primal_scale);
+    }
+    const int32_t fail = !factor_ok ? kNotPositiveDefinite
+                         : !new_ok  ? kNonfinite
+                         : diverged ? kInfeasible
+                                    : kRunning;
+    if (fail == kRunning) std::swap(it, nw);
+    sv.measure(it, stats);
+    ++k_it;
+    status = fail != kRunning      ? fail
+             : converged(stats)    ? kSuccess
+             : k_it >= o.max_iterations ? kMaxIterations
+                                        : kRunning;
+  }
+  std::copy(it.x.begin(), it.x.end(), out_x);
+  std::copy(it.u.begin(), it.u.end(), out_u);
+  std::copy(it.pi.begin(), it.pi.end(), out_pi);
+  std::copy(it.lam.begin(), it.lam.end(), out_lam);
+  std::copy(it.s.begin(), it.s.end(), out_s);
+  *out_status = status;
+  *out_iterations = k_it;
+  std::copy(stats, stats + 3, out_stats);
+}
+
+template <ffi::DataType DT>
+ffi::Error OcpIpm(ffi::Buffer<DT> Q, ffi::Buffer<DT> S, ffi::Buffer<DT> R, ffi::Buffer<DT> q,
+                  ffi::Buffer<DT> r, ffi::Buffer<DT> A, ffi::Buffer<DT> B, ffi::Buffer<DT> b,
+                  ffi::Buffer<DT> C, ffi::Buffer<DT> D, ffi::Buffer<DT> d, ffi::Buffer<DT> x0,
+                  ffi::Buffer<DT> wx, ffi::Buffer<DT> wu, ffi::Buffer<DT> wpi,
+                  ffi::Buffer<DT> wlam, ffi::Buffer<DT> ws,
+                  ffi::ResultBuffer<DT> ox, ffi::ResultBuffer<DT> ou, ffi::ResultBuffer<DT> opi,
+                  ffi::ResultBuffer<DT> olam, ffi::ResultBuffer<DT> os,
+                  ffi::ResultBuffer<ffi::S32> ostatus, ffi::ResultBuffer<ffi::S32> oits,
+                  ffi::ResultBuffer<DT> ostats, int64_t max_iterations, double tol, double tau,
+                  double warm_start_floor, double infeasibility_threshold,
+                  int64_t state_constraints, int64_t warm) {
+  using T = ffi::NativeType<DT>;
+  auto qd = Q.dimensions();
+  auto rd = R.dimensions();
+  auto dd = d.dimensions();
+  if (qd.size() < 3 || rd.size() < 3 || dd.size() < 2)
+    return ffi::Error::InvalidArgument("ocp_ipm: Q, R need rank >= 3 and d rank >= 2");
+  const int64_t nx = qd[qd.size() - 1];
+  const int64_t N = qd[qd.size() - 3] - 1;
+  const int64_t nu = rd[rd.size() - 1];
+  const int64_t nc = dd[dd.size() - 1];
+  Problem<T> p{N, nx, nu, nc, nx + nu};
+  const int64_t per = (N + 1) * nx * nx;
+  const int64_t batch = per ? static_cast<int64_t>(Q.element_count()) / per : 0;
+  if (batch * per != static_cast<int64_t>(Q.element_count()) ||
+      static_cast<int64_t>(x0.element_count()) != batch * nx)
+    return ffi::Error::InvalidArgument("ocp_ipm: inconsistent batch dimensions");
+  Options o{max_iterations, tol, tau, warm_start_floor, infeasibility_threshold,
+            state_constraints != 0, warm != 0};
+  for (int64_t i = 0; i < batch; ++i) {
+    p.Q = Q.typed_data() + i * per;
+    p.S = S.typed_data() + i * N * nu * nx;
+    p.R = R.typed_data() + i * N * nu * nu;
+    p.q = q.typed_data() + i * (N + 1) * nx;
+    p.r = r.typed_data() + i * N * nu;
+    p.A = A.typed_data() + i * N * nx * nx;
+    p.B = B.typed_data() + i * N * nx * nu;
+    p.b = b.typed_data() + i * N * nx;
+    p.C = C.typed_data() + i * N * nc * nx;
+    p.D = D.typed_data() + i * N * nc * nu;
+    p.d = d.typed_data() + i * N * nc;
+    p.x0 = x0.typed_data() + i * nx;
+    solve_one<T>(p, wx.typed_data() + i * (N + 1) * nx, wu.typed_data() + i * N * nu,
+                 wpi.typed_data() + i * N * nx, wlam.typed_data() + i * N * nc,
+                 ws.typed_data() + i * N * nc, o, ox->typed_data() + i * (N + 1) * nx,
+                 ou->typed_data() + i * N * nu, opi->typed_data() + i * N * nx,
+                 olam->typed_data() + i * N * nc, os->typed_data() + i * N * nc,
+                 ostatus->typed_data() + i, oits->typed_data() + i,
+                 ostats->typed_data() + i * 3);
+  }
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+#define NMPC_BIND(DT)                                                                     \
+  ffi::Ffi::Bind()                                                                        \
+      .Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>()               \
+      .Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>()               \
+      .Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>()               \
+      .Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>()               \
+      .Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>()               \
+      .Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<DT>>()                                      \
+      .Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>()               \
+      .Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>().Ret<ffi::Buffer<ffi::S32>>()         \
+      .Ret<ffi::Buffer<ffi::S32>>().Ret<ffi::Buffer<DT>>()                                \
+      .Attr<int64_t>("max_iterations").Attr<double>("tol").Attr<double>("tau")            \
+      .Attr<double>("warm_start_floor").Attr<double>("infeasibility_threshold")           \
+      .Attr<int64_t>("state_constraints").Attr<int64_t>("warm")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(NmpcOcpIpmF64, OcpIpm<ffi::F64>, NMPC_BIND(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(NmpcOcpIpmF32, OcpIpm<ffi::F32>, NMPC_BIND(ffi::F32));
