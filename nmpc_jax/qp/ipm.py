@@ -410,6 +410,9 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
         return it_next, k_next, status_next, new_stats._replace(iterations=k_next), res_next
 
     init, res0, stats0 = measure(init)
+    # Non-finite data: the costates measured from it are not finite either; the returned
+    # iterate is the (zero) starting point.
+    init = init._replace(pi=jnp.where(data_ok, init.pi, jnp.zeros_like(init.pi)))
     status0 = jnp.where(
         ~data_ok,
         jnp.int32(Status.NONFINITE),

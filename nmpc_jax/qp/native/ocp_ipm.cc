@@ -47,18 +47,39 @@ inline T nmin(T a, T b) {
   return a < b ? a : b;
 }
 
-template <typename T>
-T amax_abs(const T* a, int64_t n) {
-  T m = 0;
-  for (int64_t i = 0; i < n; ++i) m = nmax(m, std::abs(a[i]));
-  return m;
+// max(init, max_i f(a_i)) with NaN propagated (jnp.max), as a vectorisable reduction.
+template <typename T, typename F>
+inline T reduce_max(const T* __restrict__ a, int64_t n, T init, F f) {
+  T m = init;
+  int nan = 0;
+#pragma omp simd reduction(max : m) reduction(| : nan)
+  for (int64_t i = 0; i < n; ++i) {
+    const T v = f(a[i], i);
+    nan |= v != v;
+    m = v > m ? v : m;
+  }
+  return nan ? std::numeric_limits<T>::quiet_NaN() : m;
 }
 
 template <typename T>
-bool all_finite(const T* a, int64_t n) {
-  for (int64_t i = 0; i < n; ++i)
-    if (!std::isfinite(a[i])) return false;
-  return true;
+T amax_abs(const T* a, int64_t n) {
+  return reduce_max(a, n, T(0), [](T v, int64_t) { return std::abs(v); });
+}
+
+template <typename T>
+bool all_zero(const T* __restrict__ a, int64_t n) {
+  bool zero = true;
+  for (int64_t i = 0; i < n; ++i) zero &= a[i] == T(0);
+  return zero;
+}
+
+// a - a is 0 for finite a and NaN for inf or NaN: a reduction the compiler vectorises.
+template <typename T>
+bool all_finite(const T* __restrict__ a, int64_t n) {
+  T acc = 0;
+#pragma omp simd reduction(+ : acc)
+  for (int64_t i = 0; i < n; ++i) acc += a[i] - a[i];
+  return acc == 0;
 }
 
 template <typename T>
@@ -69,78 +90,118 @@ inline T dot(const T* __restrict__ a, const T* __restrict__ b, int64_t n) {
   return acc;
 }
 
-// y (m) = A (m x n) v (+ y if accumulate)
+// y (m) = A (m x n, row stride lda) v (+ y if accumulate)
 template <typename T>
 inline void mv(const T* __restrict__ A, const T* __restrict__ v, T* __restrict__ y, int64_t m,
-               int64_t n, bool accumulate) {
-  for (int64_t i = 0; i < m; ++i) y[i] = (accumulate ? y[i] : T(0)) + dot(A + i * n, v, n);
+               int64_t n, bool accumulate, int64_t lda = -1) {
+  if (lda < 0) lda = n;
+  for (int64_t i = 0; i < m; ++i) y[i] = (accumulate ? y[i] : T(0)) + dot(A + i * lda, v, n);
 }
 
-// y (n) += A^T v,  A (m x n)
+// x (w) = scale (x0 + sign sum_{l in [l0, l1)} coef[l * cs] rows[l * rs .. + w]): one step of a
+// triangular solve with w right-hand sides, each chunk of W columns kept in registers across l
+// (updating x in memory instead makes each l wait for the previous store).
 template <typename T>
-inline void mtv_add(const T* __restrict__ A, const T* __restrict__ v, T* __restrict__ y,
-                    int64_t m, int64_t n) {
-  for (int64_t i = 0; i < m; ++i) {
-    const T a = v[i];
-    const T* row = A + i * n;
+inline void row_update(T* x, const T* x0, const T* __restrict__ rows,
+                       int64_t rs, const T* __restrict__ coef, int64_t cs, int64_t l0, int64_t l1,
+                       int64_t w, T sign, T scale) {
+  constexpr int64_t W = 32 / sizeof(T);
+  int64_t j0 = 0;
+  for (; j0 + W <= w; j0 += W) {
+    T acc[W];
 #pragma omp simd
-    for (int64_t j = 0; j < n; ++j) y[j] += a * row[j];
+    for (int64_t j = 0; j < W; ++j) acc[j] = 0;
+    for (int64_t l = l0; l < l1; ++l) {
+      const T a = coef[l * cs];
+      const T* r = rows + l * rs + j0;
+#pragma omp simd
+      for (int64_t j = 0; j < W; ++j) acc[j] += a * r[j];
+    }
+#pragma omp simd
+    for (int64_t j = 0; j < W; ++j) x[j0 + j] = scale * (x0[j0 + j] + sign * acc[j]);
+  }
+  for (int64_t j = j0; j < w; ++j) {
+    T acc = 0;
+    for (int64_t l = l0; l < l1; ++l) acc += coef[l * cs] * rows[l * rs + j];
+    x[j] = scale * (x0[j] + sign * acc);
+  }
+}
+
+// y (n) += A^T v,  A (m x n, row stride lda)
+template <typename T>
+inline void mtv_add(const T* A, const T* v, T* y, int64_t m, int64_t n, int64_t lda = -1) {
+  row_update(y, y, A, lda < 0 ? n : lda, v, int64_t(1), int64_t(0), m, n, T(1), T(1));
+}
+
+// One MR x W block of C = [C +] alpha op(A) B, accumulated in registers.
+template <typename T, bool TransA, int64_t MR, int64_t W>
+inline void gemm_block(int64_t i0, int64_t j0, int64_t k, T alpha, const T* __restrict__ A,
+                       int64_t lda, const T* __restrict__ B, int64_t ldb, T* __restrict__ C,
+                       int64_t ldc, bool accumulate) {
+  T acc[MR][W] = {};
+  for (int64_t l = 0; l < k; ++l) {
+    const T* brow = B + l * ldb + j0;
+    for (int64_t r = 0; r < MR; ++r) {
+      const T a = TransA ? A[l * lda + i0 + r] : A[(i0 + r) * lda + l];
+#pragma omp simd
+      for (int64_t j = 0; j < W; ++j) acc[r][j] += a * brow[j];
+    }
+  }
+  for (int64_t r = 0; r < MR; ++r) {
+    T* crow = C + (i0 + r) * ldc + j0;
+#pragma omp simd
+    for (int64_t j = 0; j < W; ++j) crow[j] = (accumulate ? crow[j] : T(0)) + alpha * acc[r][j];
   }
 }
 
 // C (m x n, row stride ldc) = [C +] alpha op(A) B, op(A) = A (m x k, stride lda) or, with
-// TransA, A^T for A (k x m).  Blocks of MR x W outputs are accumulated in registers (the
-// per-stage matrices are 12-24 wide: accumulating into memory rows instead makes every step
-// wait for the previous store); the edges take the plain loop.
-template <typename T, bool TransA>
+// TransA, A^T for A (k x m).  Outputs are computed in register blocks of 4 rows by 16 or 8
+// columns (the per-stage matrices are 12-24 wide; accumulating into memory rows instead makes
+// every step wait for the previous store), the edges by plain loops.  Lower: only the blocks
+// that touch the lower triangle (i >= j) are computed, for symmetric results.
+template <typename T, bool TransA, bool Lower = false>
 void gemm(int64_t m, int64_t n, int64_t k, T alpha, const T* __restrict__ A, int64_t lda,
           const T* __restrict__ B, int64_t ldb, T* __restrict__ C, int64_t ldc,
           bool accumulate) {
-  constexpr int64_t W = 32 / sizeof(T);
-  constexpr int64_t MR = 4;
-  auto a_at = [&](int64_t i, int64_t l) { return TransA ? A[l * lda + i] : A[i * lda + l]; };
-  const int64_t m_full = m - m % MR, n_full = n - n % W;
+  constexpr int64_t MR = 4, W = 64 / sizeof(T), W2 = W / 2;
+  const int64_t m_full = m - m % MR;
+  int64_t n_done = 0;
   for (int64_t i0 = 0; i0 < m_full; i0 += MR) {
-    for (int64_t j0 = 0; j0 < n_full; j0 += W) {
-      T acc[MR][W] = {};
-      for (int64_t l = 0; l < k; ++l) {
-        const T* brow = B + l * ldb + j0;
-        for (int64_t r = 0; r < MR; ++r) {
-          const T a = a_at(i0 + r, l);
-#pragma omp simd
-          for (int64_t j = 0; j < W; ++j) acc[r][j] += a * brow[j];
-        }
+    const int64_t j_end = Lower ? std::min(n, i0 + MR) : n;
+    int64_t j0 = 0;
+    for (; j0 + W <= j_end; j0 += W)
+      gemm_block<T, TransA, MR, W>(i0, j0, k, alpha, A, lda, B, ldb, C, ldc, accumulate);
+    for (; j0 + W2 <= j_end; j0 += W2)
+      gemm_block<T, TransA, MR, W2>(i0, j0, k, alpha, A, lda, B, ldb, C, ldc, accumulate);
+    n_done = j0;
+    for (int64_t r = i0; r < i0 + MR; ++r)
+      for (int64_t j = j0; j < j_end; ++j) {
+        T acc = 0;
+        for (int64_t l = 0; l < k; ++l)
+          acc += (TransA ? A[l * lda + r] : A[r * lda + l]) * B[l * ldb + j];
+        T* c = C + r * ldc + j;
+        *c = (accumulate ? *c : T(0)) + alpha * acc;
       }
-      for (int64_t r = 0; r < MR; ++r) {
-        T* crow = C + (i0 + r) * ldc + j0;
-#pragma omp simd
-        for (int64_t j = 0; j < W; ++j)
-          crow[j] = (accumulate ? crow[j] : T(0)) + alpha * acc[r][j];
-      }
-    }
   }
-  // Edges: rows m_full.. (all columns) and columns n_full.. (rows below m_full).
-  auto edge = [&](int64_t i, int64_t j) {
-    T acc = 0;
-    for (int64_t l = 0; l < k; ++l) acc += a_at(i, l) * B[l * ldb + j];
-    T* c = C + i * ldc + j;
-    *c = (accumulate ? *c : T(0)) + alpha * acc;
-  };
-  for (int64_t i = 0; i < m_full; ++i)
-    for (int64_t j = n_full; j < n; ++j) edge(i, j);
-  for (int64_t i = m_full; i < m; ++i)
-    for (int64_t j = 0; j < n; ++j) edge(i, j);
+  (void)n_done;
+  for (int64_t r = m_full; r < m; ++r)
+    for (int64_t j = 0; j < (Lower ? std::min(n, r + 1) : n); ++j) {
+      T acc = 0;
+      for (int64_t l = 0; l < k; ++l)
+        acc += (TransA ? A[l * lda + r] : A[r * lda + l]) * B[l * ldb + j];
+      T* c = C + r * ldc + j;
+      *c = (accumulate ? *c : T(0)) + alpha * acc;
+    }
 }
 
 // Largest alpha in (0, 1] with v + alpha dv >= 0 (``ipm.max_step_to_boundary``).
 template <typename T>
-T max_step(const T* v, const T* dv, int64_t n) {
+T max_step(const T* __restrict__ v, const T* __restrict__ dv, int64_t n) {
   if (n == 0) return T(1);
-  T m = std::numeric_limits<T>::infinity();
-  for (int64_t i = 0; i < n; ++i) {
-    m = nmin(m, dv[i] < 0 ? -v[i] / dv[i] : std::numeric_limits<T>::infinity());
-  }
-  return nmin(T(1), m);
+  const T inf = std::numeric_limits<T>::infinity();
+  // min over dv < 0 of -v / dv is -(max of v / dv): exact negations, NaN propagated.
+  const T worst = reduce_max(dv, n, -inf, [&](T d, int64_t i) { return d < 0 ? v[i] / d : -inf; });
+  return nmin(T(1), -worst);
 }
 
 template <typename T>
@@ -158,20 +219,30 @@ struct Iterate {
   }
 };
 
+// Work arrays are kept per thread and reused across calls (resize keeps the capacity): fresh
+// allocations of this size cost more in page faults than a whole IPM iteration.
 template <typename T>
 struct Solver {
-  const Problem<T>& p;
+  Problem<T> p;
   // Stacked blocks: H (N, n, n), g (N, n), M (N, nx, n), G (N, nc, n).
   std::vector<T> H, g, M, G;
+  // M^T (N, n, nx) and G^T (N, n, nc): products M z and G z as sums of rows (register
+  // accumulation) rather than one short dot product per output.
+  std::vector<T> MT, GT;
+  // First column of G that can be nonzero: nx when C = 0 (no state constraints), else 0; the
+  // products with G skip the zero block, exactly.
+  int64_t g0 = 0;
   // Residuals of the current iterate: r_dyn (N, nx), r_c (N, nc), grad (N, n), grad_n (nx).
   std::vector<T> r_dyn, r_c, grad, grad_n;
-  // Riccati factor: P (N+1, nx, nx), L_inv (N, nu, nu), [K k] (N, nu, nx + 1); p (N+1, nx).
-  std::vector<T> P, Linv, Kk, pv;
+  // Riccati factor: P (N+1, nx, nx), the Cholesky factors L (N, nu, nu) of Z_uu with their
+  // reciprocal diagonals (N, nu), [K k] (N, nu, nx + 1); p (N+1, nx).
+  std::vector<T> P, Lf, Ld, Kk, pv;
   // Work: H~ (N, n, n), step gradient (N, n), directions, scratch.
   std::vector<T> Ht, hg, dx, du, ds, dlam, ds_aff, dlam_aff, target, w;
-  std::vector<T> PM, Z, zv, Y, Wk, U, tmp, L, Gs;
+  std::vector<T> PM, Z, zv, Y, U, tmp, Gs;
 
-  explicit Solver(const Problem<T>& prob) : p(prob) {
+  void setup(const Problem<T>& prob) {
+    p = prob;
     const int64_t N = p.N, nx = p.nx, nu = p.nu, nc = p.nc, n = p.n;
     H.assign(N * n * n, 0); g.resize(N * n); M.resize(N * nx * n); G.resize(N * nc * n);
     for (int64_t k = 0; k < N; ++k) {
@@ -197,15 +268,23 @@ struct Solver {
         for (int64_t j = 0; j < nu; ++j) G[(k * nc + i) * n + nx + j] = p.D[(k * nc + i) * nu + j];
       }
     }
+    g0 = all_zero(p.C, N * nc * nx) ? nx : 0;
+    MT.resize(N * n * nx);
+    GT.resize(N * n * nc);
+    for (int64_t k = 0; k < N; ++k) {
+      for (int64_t i = 0; i < nx; ++i)
+        for (int64_t j = 0; j < n; ++j) MT[(k * n + j) * nx + i] = M[(k * nx + i) * n + j];
+      for (int64_t i = 0; i < nc; ++i)
+        for (int64_t j = 0; j < n; ++j) GT[(k * n + j) * nc + i] = G[(k * nc + i) * n + j];
+    }
     r_dyn.resize(N * nx); r_c.resize(N * nc); grad.resize(N * n); grad_n.resize(nx);
-    P.resize((N + 1) * nx * nx); Linv.resize(N * nu * nu); Kk.resize(N * nu * (nx + 1));
+    P.resize((N + 1) * nx * nx); Lf.assign(N * nu * nu, T(0)); Ld.resize(N * nu); Kk.resize(N * nu * (nx + 1));
     pv.resize((N + 1) * nx);
     Ht.resize(N * n * n); hg.resize(N * n); dx.resize((N + 1) * nx); du.resize(N * nu);
     ds.resize(N * nc); dlam.resize(N * nc); ds_aff.resize(N * nc); dlam_aff.resize(N * nc);
     target.resize(N * nc); w.resize(N * nc);
     PM.resize(nx * n); Z.resize(n * n); zv.resize(n); Y.resize(nu * (nx + 1));
-    Wk.resize(nu * (nx + 1)); U.resize(nx * (nx + 1)); tmp.resize(std::max(n, nx) + 1);
-    L.resize(nu * nu); Gs.resize(nc * n);
+    U.resize(nx * (nx + 1)); tmp.resize(std::max(n, nx) + 1); Gs.resize(nc * n);
   }
 
   // ``ipm._measure``: residuals of ``it``, its costates written into it.pi, and the statistics
@@ -218,23 +297,21 @@ struct Solver {
       for (int64_t i = 0; i < nx; ++i) z[i] = it.x[k * nx + i];
       for (int64_t i = 0; i < nu; ++i) z[nx + i] = it.u[k * nu + i];
       T* rd = &r_dyn[k * nx];
-      mv(&M[k * nx * n], z, rd, nx, n, false);
-      for (int64_t i = 0; i < nx; ++i) {
-        rd[i] += p.b[k * nx + i] - it.x[(k + 1) * nx + i];
-        primal = nmax(primal, std::abs(rd[i]));
-      }
+      for (int64_t i = 0; i < nx; ++i) rd[i] = p.b[k * nx + i] - it.x[(k + 1) * nx + i];
+      mtv_add(&MT[k * n * nx], z, rd, n, nx);
       T* rc = &r_c[k * nc];
-      mv(&G[k * nc * n], z, rc, nc, n, false);
-      for (int64_t i = 0; i < nc; ++i) rc[i] += p.d[k * nc + i] - it.s[k * nc + i];
+      for (int64_t i = 0; i < nc; ++i) rc[i] = p.d[k * nc + i] - it.s[k * nc + i];
+      mtv_add(&GT[(k * n + g0) * nc], z + g0, rc, n - g0, nc);
+      // H is symmetric: H z = H^T z.
       T* gr = &grad[k * n];
-      mv(&H[k * n * n], z, gr, n, n, false);
-      for (int64_t i = 0; i < n; ++i) gr[i] += g[k * n + i];
+      std::copy(&g[k * n], &g[k * n] + n, gr);
+      mtv_add(&H[k * n * n], z, gr, n, n);
     }
+    primal = amax_abs(r_dyn.data(), N * nx);
     if (N * nc) {
-      for (int64_t i = 0; i < N * nc; ++i) {
-        primal = nmax(primal, std::abs(r_c[i]));
-        comp = nmax(comp, it.s[i] * it.lam[i]);
-      }
+      primal = nmax(primal, amax_abs(r_c.data(), N * nc));
+      const T* lam = it.lam.data();
+      comp = reduce_max(it.s.data(), N * nc, T(0), [&](T sv, int64_t i) { return sv * lam[i]; });
     }
     const T* QN = p.Q + N * nx * nx;
     mv(QN, &it.x[N * nx], grad_n.data(), nx, nx, false);
@@ -244,11 +321,9 @@ struct Solver {
     for (int64_t k = N - 1; k >= 1; --k) {
       T* out = &it.pi[(k - 1) * nx];
       for (int64_t i = 0; i < nx; ++i) out[i] = grad[k * n + i];
-      for (int64_t c = 0; c < nc; ++c) {
-        const T l = -it.lam[k * nc + c];
-        const T* row = p.C + (k * nc + c) * nx;
-        for (int64_t i = 0; i < nx; ++i) out[i] += l * row[i];
-      }
+      if (g0 == 0)
+        row_update(out, out, p.C + k * nc * nx, nx, &it.lam[k * nc], int64_t(1), int64_t(0), nc,
+                   nx, T(-1), T(1));
       mtv_add(p.A + k * nx * nx, &it.pi[k * nx], out, nx, nx);
     }
     // Stationarity in u: grad_u + B^T pi - D^T lam.
@@ -257,11 +332,8 @@ struct Solver {
     for (int64_t k = 0; k < N; ++k) {
       for (int64_t i = 0; i < nu; ++i) su[i] = grad[k * n + nx + i];
       mtv_add(p.B + k * nx * nu, &it.pi[k * nx], su, nx, nu);
-      for (int64_t c = 0; c < nc; ++c) {
-        const T l = -it.lam[k * nc + c];
-        const T* row = p.D + (k * nc + c) * nu;
-        for (int64_t i = 0; i < nu; ++i) su[i] += l * row[i];
-      }
+      row_update(su, su, p.D + k * nc * nu, nu, &it.lam[k * nc], int64_t(1), int64_t(0), nc, nu,
+                 T(-1), T(1));
       for (int64_t i = 0; i < nu; ++i) dual = nmax(dual, std::abs(su[i]));
     }
     stats[0] = primal;
@@ -272,15 +344,16 @@ struct Solver {
   // hg = grad + G^T ((lam r_c - target) / s)   (``step_gradient``; target nullptr means 0).
   void step_gradient(const Iterate<T>& it, const T* tgt) {
     const int64_t N = p.N, nc = p.nc, n = p.n;
-    for (int64_t i = 0; i < N * n; ++i) hg[i] = grad[i];
-    for (int64_t k = 0; k < N; ++k)
+    for (int64_t k = 0; k < N; ++k) {
+      T* wk = &w[k * nc];
       for (int64_t c = 0; c < nc; ++c) {
         const int64_t j = k * nc + c;
-        const T wj = (it.lam[j] * r_c[j] - (tgt ? tgt[j] : T(0))) / it.s[j];
-        const T* row = &G[j * n];
-        T* out = &hg[k * n];
-        for (int64_t i = 0; i < n; ++i) out[i] += wj * row[i];
+        wk[c] = (it.lam[j] * r_c[j] - (tgt ? tgt[j] : T(0))) / it.s[j];
       }
+      std::copy(&grad[k * n], &grad[k * n] + g0, &hg[k * n]);
+      row_update(&hg[k * n] + g0, &grad[k * n] + g0, &G[k * nc * n] + g0, n, wk, int64_t(1),
+                 int64_t(0), nc, n - g0, T(1), T(1));
+    }
   }
 
   // ``riccati.factorize`` on (Ht, hg, Q_N, grad_n, M, r_dyn): P, L_inv, [K k] and p.
@@ -294,52 +367,56 @@ struct Solver {
       const T* Pn = &P[(k + 1) * nx * nx];
       const T* pn = &pv[(k + 1) * nx];
       const T* Mk = &M[k * nx * n];
-      // Z = H~_k + M_k^T (P M_k)
+      // Z = H~_k + M_k^T (P M_k), lower triangle (all that is read below).
       gemm<T, false>(nx, n, nx, T(1), Pn, nx, Mk, n, PM.data(), n, false);
       const T* Hk = &Ht[k * n * n];
       std::copy(Hk, Hk + n * n, Z.begin());
-      gemm<T, true>(n, n, nx, T(1), Mk, n, PM.data(), n, Z.data(), n, true);
+      gemm<T, true, true>(n, n, nx, T(1), Mk, n, PM.data(), n, Z.data(), n, true);
       // z = h_k + M_k^T (P b_k + p)
       mv(Pn, &r_dyn[k * nx], Pb, nx, nx, false);
       for (int64_t i = 0; i < nx; ++i) Pb[i] += pn[i];
       for (int64_t i = 0; i < n; ++i) zv[i] = hg[k * n + i];
       mtv_add(Mk, Pb, zv.data(), nx, n);
-      // sym(Z_uu) = L L^T (Cholesky, lower); a non-positive pivot makes the factor NaN, as
-      // jnp.linalg.cholesky does.
+      // Z_uu = L L^T (Cholesky of the lower triangle, with the reciprocal diagonal kept); a non-positive
+      // pivot makes the factor NaN, as jnp.linalg.cholesky does.
+      T* Lk = &Lf[k * nu * nu];
+      T* dk = &Ld[k * nu];
+      // Right-looking: after column j is scaled, the trailing lower triangle takes the rank-1
+      // update row by row (contiguous, independent rows), with column j gathered once.
+      for (int64_t i = 0; i < nu; ++i)
+        std::copy(&Z[(nx + i) * n + nx], &Z[(nx + i) * n + nx] + i + 1, Lk + i * nu);
       bool pd = true;
-      for (int64_t j = 0; j < nu && pd; ++j) {
-        for (int64_t i = j; i < nu; ++i) {
-          T acc = T(0.5) * (Z[(nx + i) * n + nx + j] + Z[(nx + j) * n + nx + i]);
-          for (int64_t l = 0; l < j; ++l) acc -= L[i * nu + l] * L[j * nu + l];
-          if (i == j) {
-            if (!(acc > 0)) { pd = false; break; }
-            L[j * nu + j] = std::sqrt(acc);
-          } else {
-            L[i * nu + j] = acc / L[j * nu + j];
-          }
+      T* col = tmp.data();
+      for (int64_t j = 0; j < nu; ++j) {
+        const T a = Lk[j * nu + j];
+        if (!(a > 0)) { pd = false; break; }
+        const T d = std::sqrt(a);
+        Lk[j * nu + j] = d;
+        dk[j] = T(1) / d;
+        for (int64_t i = j + 1; i < nu; ++i) col[i] = Lk[i * nu + j] *= dk[j];
+        for (int64_t i = j + 1; i < nu; ++i) {
+          const T c = col[i];
+          T* __restrict__ row = Lk + i * nu;
+#pragma omp simd
+          for (int64_t m = j + 1; m <= i; ++m) row[m] -= c * col[m];
         }
       }
-      T* Li = &Linv[k * nu * nu];
-      std::fill(Li, Li + nu * nu, pd ? T(0) : std::numeric_limits<T>::quiet_NaN());
-      if (pd) {
-        // L^{-1}, lower triangular, column by column.
-        for (int64_t j = 0; j < nu; ++j) {
-          Li[j * nu + j] = T(1) / L[j * nu + j];
-          for (int64_t i = j + 1; i < nu; ++i) {
-            T acc = 0;
-            for (int64_t l = j; l < i; ++l) acc -= L[i * nu + l] * Li[l * nu + j];
-            Li[i * nu + j] = acc / L[i * nu + i];
-          }
-        }
+      if (!pd) {
+        std::fill(Lk, Lk + nu * nu, std::numeric_limits<T>::quiet_NaN());
+        std::fill(dk, dk + nu, std::numeric_limits<T>::quiet_NaN());
       }
-      // Y = L^{-1} [Z_ux z_u]  (nu x (nx + 1)), [K k] = -L^{-T} Y.
+      // Y = L^{-1} [Z_ux z_u]  (nu x (nx + 1)) by forward substitution, then
+      // [K k] = -L^{-T} Y by backward substitution.
+      T* w0 = U.data();  // [Z_ux z_u] row i, then Y row i
       for (int64_t i = 0; i < nu; ++i) {
-        std::copy(&Z[(nx + i) * n], &Z[(nx + i) * n] + nx, &Wk[i * w1]);
-        Wk[i * w1 + nx] = zv[nx + i];
+        std::copy(&Z[(nx + i) * n], &Z[(nx + i) * n] + nx, w0);
+        w0[nx] = zv[nx + i];
+        row_update(&Y[i * w1], w0, Y.data(), w1, Lk + i * nu, 1, 0, i, w1, T(-1), dk[i]);
       }
-      gemm<T, false>(nu, w1, nu, T(1), Li, nu, Wk.data(), w1, Y.data(), w1, false);
-      gemm<T, true>(nu, w1, nu, T(-1), Li, nu, Y.data(), w1, &Kk[k * nu * w1], w1, false);
-      // [P p] = [Z_xx z_x] - Y_x^T Y, P symmetrised.
+      T* Kb = &Kk[k * nu * w1];
+      for (int64_t i = nu - 1; i >= 0; --i)
+        row_update(Kb + i * w1, &Y[i * w1], Kb, w1, Lk + i, nu, i + 1, nu, w1, T(1), -dk[i]);
+      // [P p] = [Z_xx z_x] - Y_x^T Y, P from its lower triangle.
       for (int64_t i = 0; i < nx; ++i) {
         std::copy(&Z[i * n], &Z[i * n] + nx, &U[i * w1]);
         U[i * w1 + nx] = zv[i];
@@ -349,8 +426,10 @@ struct Solver {
       T* pk = &pv[k * nx];
       for (int64_t i = 0; i < nx; ++i) {
         pk[i] = U[i * w1 + nx];
-        for (int64_t j = 0; j < nx; ++j)
-          Pk[i * nx + j] = T(0.5) * (U[i * w1 + j] + U[j * w1 + i]);
+        for (int64_t j = 0; j <= i; ++j) {
+          Pk[i * nx + j] = U[i * w1 + j];
+          Pk[j * nx + i] = U[i * w1 + j];
+        }
       }
     }
   }
@@ -370,20 +449,20 @@ struct Solver {
       mtv_add(&M[k * nx * n], Pb, zv.data(), nx, n);
       // p = z_x + K^T z_u
       T* pk = &pv[k * nx];
-      const T* Kb = &Kk[k * nu * w1];
+      T* Kb = &Kk[k * nu * w1];
       for (int64_t i = 0; i < nx; ++i) pk[i] = zv[i];
       for (int64_t l = 0; l < nu; ++l) {
         const T a = zv[nx + l];
         for (int64_t i = 0; i < nx; ++i) pk[i] += a * Kb[l * w1 + i];
       }
       // k = -L^{-T} (L^{-1} z_u)
-      const T* Li = &Linv[k * nu * nu];
-      mv(Li, &zv[nx], y, nu, nu, false);
-      T* kk = &Kk[k * nu * w1];
-      for (int64_t i = 0; i < nu; ++i) kk[i * w1 + nx] = 0;
-      for (int64_t l = 0; l < nu; ++l) {
-        const T a = -y[l];
-        for (int64_t i = 0; i <= l; ++i) kk[i * w1 + nx] += a * Li[l * nu + i];
+      const T* Lk = &Lf[k * nu * nu];
+      const T* dk = &Ld[k * nu];
+      for (int64_t i = 0; i < nu; ++i) y[i] = (zv[nx + i] - dot(Lk + i * nu, y, i)) * dk[i];
+      for (int64_t i = nu - 1; i >= 0; --i) {
+        T acc = y[i];
+        for (int64_t l = i + 1; l < nu; ++l) acc += Lk[l * nu + i] * Kb[l * w1 + nx];
+        Kb[i * w1 + nx] = -acc * dk[i];
       }
     }
   }
@@ -401,15 +480,14 @@ struct Solver {
       for (int64_t i = 0; i < nx; ++i) z[i] = dx[k * nx + i];
       for (int64_t i = 0; i < nu; ++i) z[nx + i] = uk[i];
       T* xn = &dx[(k + 1) * nx];
-      mv(&M[k * nx * n], z, xn, nx, n, false);
-      for (int64_t i = 0; i < nx; ++i) xn[i] += r_dyn[k * nx + i];
+      std::copy(&r_dyn[k * nx], &r_dyn[k * nx] + nx, xn);
+      mtv_add(&MT[k * n * nx], z, xn, n, nx);
       // ds = G dz + r_c;  dlam = (target - s lam - lam ds) / s
+      std::copy(&r_c[k * nc], &r_c[k * nc] + nc, &ds_out[k * nc]);
+      mtv_add(&GT[(k * n + g0) * nc], z + g0, &ds_out[k * nc], n - g0, nc);
       for (int64_t c = 0; c < nc; ++c) {
         const int64_t j = k * nc + c;
-        const T* row = &G[j * n];
-        T acc = 0;
-        for (int64_t i = 0; i < n; ++i) acc += row[i] * z[i];
-        const T dsj = acc + r_c[j];
+        const T dsj = ds_out[j];
         ds_out[j] = dsj;
         dlam_out[j] = ((tgt ? tgt[j] : T(0)) - it.s[j] * it.lam[j] - it.lam[j] * dsj) / it.s[j];
       }
@@ -438,7 +516,8 @@ void solve_one(const Problem<T>& p, const T* ws_x, const T* ws_u, const T* ws_pi
   const T mu_scale = nmax(primal_scale, dual_scale);
   const T denom = static_cast<T>(std::max<int64_t>(nct, 1));
 
-  Solver<T> sv(p);
+  static thread_local Solver<T> sv;
+  sv.setup(p);
   bool data_ok = all_finite(p.Q, (N + 1) * nx * nx) && all_finite(p.S, N * nu * nx) &&
                  all_finite(p.R, N * nu * nu) && all_finite(p.q, (N + 1) * nx) &&
                  all_finite(p.r, N * nu) && all_finite(p.A, N * nx * nx) &&
@@ -450,8 +529,9 @@ void solve_one(const Problem<T>& p, const T* ws_x, const T* ws_u, const T* ws_pi
               all_finite(ws_pi, N * nx) && all_finite(ws_lam, nct) && all_finite(ws_s, nct);
 
   // ``initial_iterate``
-  Iterate<T> it;
+  static thread_local Iterate<T> it, nw;
   it.resize(N, nx, nu, nc);
+  nw.resize(N, nx, nu, nc);
   if (!o.warm) {
     std::fill(it.x.begin(), it.x.end(), T(0));
     std::copy(p.x0, p.x0 + nx, it.x.begin());
@@ -491,19 +571,18 @@ void solve_one(const Problem<T>& p, const T* ws_x, const T* ws_u, const T* ws_pi
 
   T stats[3];
   sv.measure(it, stats);
+  if (!data_ok) std::fill(it.pi.begin(), it.pi.end(), T(0));
   int32_t status = !data_ok ? kNonfinite : (converged(stats) ? kSuccess : kRunning);
   int32_t k_it = 0;
-  Iterate<T> nw;
-  nw.resize(N, nx, nu, nc);
   while (status == kRunning) {
     // H~ = H + G^T Sigma G (inputs block only without state constraints).
     std::copy(sv.H.begin(), sv.H.end(), sv.Ht.begin());
-    const int64_t lo = o.state_constraints ? 0 : nx;
+    const int64_t lo = std::max<int64_t>(o.state_constraints ? 0 : nx, sv.g0);
     for (int64_t k = 0; k < N && nc; ++k) {
       for (int64_t c = 0; c < nc; ++c) {
         const int64_t j = k * nc + c;
         const T sig = it.lam[j] / it.s[j];
-        for (int64_t a = 0; a < n; ++a) sv.Gs[c * n + a] = sig * sv.G[j * n + a];
+        for (int64_t a = lo; a < n; ++a) sv.Gs[c * n + a] = sig * sv.G[j * n + a];
       }
       gemm<T, true>(n - lo, n - lo, nc, T(1), &sv.G[k * nc * n + lo], n, sv.Gs.data() + lo, n,
                     &sv.Ht[k * n * n + lo * n + lo], n, true);
@@ -542,7 +621,7 @@ void solve_one(const Problem<T>& p, const T* ws_x, const T* ws_u, const T* ws_pi
       nw.lam[i] = it.lam[i] + alpha * sv.dlam[i];
       nw.s[i] = it.s[i] + alpha * sv.ds[i];
     }
-    const bool factor_ok = all_finite(sv.Linv.data(), N * nu * nu);
+    const bool factor_ok = all_finite(sv.Ld.data(), N * nu);
     const bool new_ok = all_finite(nw.x.data(), nw.x.size()) &&
                         all_finite(nw.u.data(), nw.u.size()) &&
                         all_finite(nw.pi.data(), nw.pi.size()) &&
@@ -550,11 +629,9 @@ void solve_one(const Problem<T>& p, const T* ws_x, const T* ws_u, const T* ws_pi
                         all_finite(nw.s.data(), nw.s.size());
     bool diverged = false;
     if (nct) {
-      T lmax = -std::numeric_limits<T>::infinity(), smax = lmax;
-      for (int64_t i = 0; i < nct; ++i) {
-        lmax = nmax(lmax, nw.lam[i]);
-        smax = nmax(smax, nw.s[i]);
-      }
+      auto id = [](T v, int64_t) { return v; };
+      const T lmax = reduce_max(nw.lam.data(), nct, -std::numeric_limits<T>::infinity(), id);
+      const T smax = reduce_max(nw.s.data(), nct, -std::numeric_limits<T>::infinity(), id);
       diverged = (lmax > static_cast<T>(o.threshold) * dual_scale) ||
                  (smax > static_cast<T>(o.threshold) * primal_scale);
     }
