@@ -9,7 +9,7 @@ multipliers and slacks: the barrier Hessian H~ = H + D^T Sigma D, the Riccati fa
 measurement (with its costate scan).  A near-empty jitted call gives the dispatch cost.
 
     python -m benchmarks.phases --N 50 --dtype float64 --repeats 300      # JSON on stdout
-    python -m benchmarks.phases --profile 20    # also: the RTI step's kernels by kind (CPU)
+    python -m benchmarks.phases --profile 20 --kernel xla   # also: the RTI step's kernels by kind
 
 ``--profile K`` traces K RTI steps with JAX's profiler (XLA's CPU runtime then emits one trace
 event per kernel) and sums the kernels' durations by kind (the instruction name without its
@@ -155,6 +155,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--json", default=None, help="also write the figures to this file")
     parser.add_argument("--profile", type=int, default=0, metavar="STEPS",
                         help="also trace this many RTI steps and sum kernel time by kind (CPU)")
+    parser.add_argument("--kernel", choices=("auto", "xla", "native"), default="auto",
+                        help="IPMOptions.kernel (xla: XLA's IPM, whose kernels the profile lists; "
+                             "auto / native on a CPU: the native IPM, one ffi_call per step)")
     args = parser.parse_args(argv)
     if args.N < 2 or args.repeats < 1:
         parser.error("--N must be >= 2 and --repeats >= 1")
@@ -167,7 +170,10 @@ def main(argv: list[str] | None = None) -> dict:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    out = run(args.N, args.dtype, args.repeats, profile_steps=args.profile)
+    from benchmarks import common
+
+    out = run(args.N, args.dtype, args.repeats, solver=common.SolverConfig(kernel=args.kernel),
+              profile_steps=args.profile)
     text = json.dumps(out, indent=2)
     if args.json:
         with open(args.json, "w") as f:

@@ -194,10 +194,11 @@ def test_phases_kernel_profile(tmp_path):
 
     out = tmp_path / "phases.json"
     subprocess.run([sys.executable, "-m", "benchmarks.phases", "--N", str(N), "--repeats", "2",
-                    "--profile", "2", "--json", str(out)], check=True, capture_output=True)
+                    "--profile", "2", "--kernel", "xla", "--json", str(out)], check=True,
+                   capture_output=True)
     prof = json.loads(out.read_text())["kernel_profile"]
     kinds = {k["kind"]: k for k in prof["kinds"]}
-    # The Riccati factorisation's Cholesky runs once per stage and IPM iteration.
+    # XLA's IPM: the Riccati factorisation's Cholesky runs once per stage and IPM iteration.
     assert "cholesky" in kinds and kinds["cholesky"]["calls_per_step"] >= N
     assert prof["kernel_calls_per_step"] > 10 * N
     assert abs(sum(k["share"] for k in prof["kinds"]) - 1.0) < 0.5
