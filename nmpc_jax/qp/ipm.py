@@ -62,11 +62,13 @@ class IPMOptions:
                             convergence test always use the full C, so a nonzero C under False
                             only makes the Newton steps inexact (slower convergence, never a
                             wrong SUCCESS).
-    kernel:                 "auto" (default): on a CPU, with ``riccati="sequential"``, the whole
-                            solve runs as one native call (``qp.native``: this algorithm in C++,
-                            several times faster than XLA's thousands of small kernels per
-                            iteration); elsewhere, and where the native kernel cannot be built
-                            (one warning), the XLA implementation below.  "xla": always XLA's.
+    kernel:                 "auto" (default): where JAX's default backend is the CPU, with
+                            ``riccati="sequential"``, the whole solve runs as one native call
+                            (``qp.native``: this algorithm in C++, several times faster than
+                            XLA's thousands of small kernels per iteration; a program lowered
+                            for another platform still gets XLA's); elsewhere, and where the
+                            native kernel cannot be built (one warning), the XLA implementation
+                            below.  "xla": always XLA's.
                             "native": the native kernel (CPU only; ValueError if unavailable).
                             All give the same iterates to round-off.
     """
@@ -264,7 +266,10 @@ def _solve_qp(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) -> Q
     _validate_qp(qp, warm_start)
     kernel = options.kernel
     if kernel == "auto":
-        kernel = "native" if options.riccati == "sequential" else "xla"
+        # The native kernel only where programs run on CPUs by default: a GPU process neither
+        # builds it nor traces it.
+        cpu = jax.default_backend() == "cpu"
+        kernel = "native" if options.riccati == "sequential" and cpu else "xla"
         if kernel == "native" and not native.available():
             native.warn_unavailable()
             kernel = "xla"
