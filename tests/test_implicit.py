@@ -1,7 +1,7 @@
 """Implicit derivatives of the QP solvers and of the RTI (nmpc_jax.qp.implicit), float64.
 
 References, none of them produced by the code under test:
-  * central finite differences of a scalar loss of the solution, solved to tolerance 1e-12
+  * central finite differences of a scalar loss of the solution, solved to tolerance 1e-13
     (relative error <= 1e-4 on every field of the OCP QP, the dense QP and the RTI inputs);
   * the derivative of the dense KKT system on the active set found by qpOASES
     (tests/references/casadi_qp.py), solved with numpy;
@@ -26,7 +26,7 @@ from nmpc_jax.qp.types import OCPQP, QPIterate
 from nmpc_jax.types import Status
 from references import casadi_qp as cq
 
-TIGHT = IPMOptions(max_iterations=100, tolerance=1e-12)
+TIGHT = IPMOptions(max_iterations=100, tolerance=1e-13)
 EPS = 1e-6
 # The size of the locomotion QP per stage (12 states, 12 forces, 24 rows) over 8 stages; every
 # QP test uses it, so one compiled program serves them all.

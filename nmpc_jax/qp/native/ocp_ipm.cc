@@ -155,17 +155,24 @@ inline void gemm_block(int64_t i0, int64_t j0, int64_t k, T alpha, const T* __re
 }
 
 // C (m x n, row stride ldc) = [C +] alpha op(A) B, op(A) = A (m x k, stride lda) or, with
-// TransA, A^T for A (k x m).  Outputs are computed in register blocks of 4 rows by 16 or 8
-// columns (the per-stage matrices are 12-24 wide; accumulating into memory rows instead makes
-// every step wait for the previous store), the edges by plain loops.  Lower: only the blocks
-// that touch the lower triangle (i >= j) are computed, for symmetric results.
+// TransA, A^T for A (k x m).  Outputs are computed in register blocks of 4 rows by 64 and then
+// 32 bytes of columns (8 and 4 doubles; the per-stage matrices are 12-24 wide: accumulating
+// into memory rows instead makes every step wait for the previous store), the edges element by
+// element.  Lower: only the blocks that touch the lower triangle (i >= j) are computed, for
+// symmetric results.
 template <typename T, bool TransA, bool Lower = false>
 void gemm(int64_t m, int64_t n, int64_t k, T alpha, const T* __restrict__ A, int64_t lda,
           const T* __restrict__ B, int64_t ldb, T* __restrict__ C, int64_t ldc,
           bool accumulate) {
   constexpr int64_t MR = 4, W = 64 / sizeof(T), W2 = W / 2;
+  auto edge = [&](int64_t r, int64_t j) {
+    T acc = 0;
+    for (int64_t l = 0; l < k; ++l)
+      acc += (TransA ? A[l * lda + r] : A[r * lda + l]) * B[l * ldb + j];
+    T* c = C + r * ldc + j;
+    *c = (accumulate ? *c : T(0)) + alpha * acc;
+  };
   const int64_t m_full = m - m % MR;
-  int64_t n_done = 0;
   for (int64_t i0 = 0; i0 < m_full; i0 += MR) {
     const int64_t j_end = Lower ? std::min(n, i0 + MR) : n;
     int64_t j0 = 0;
@@ -173,25 +180,11 @@ void gemm(int64_t m, int64_t n, int64_t k, T alpha, const T* __restrict__ A, int
       gemm_block<T, TransA, MR, W>(i0, j0, k, alpha, A, lda, B, ldb, C, ldc, accumulate);
     for (; j0 + W2 <= j_end; j0 += W2)
       gemm_block<T, TransA, MR, W2>(i0, j0, k, alpha, A, lda, B, ldb, C, ldc, accumulate);
-    n_done = j0;
     for (int64_t r = i0; r < i0 + MR; ++r)
-      for (int64_t j = j0; j < j_end; ++j) {
-        T acc = 0;
-        for (int64_t l = 0; l < k; ++l)
-          acc += (TransA ? A[l * lda + r] : A[r * lda + l]) * B[l * ldb + j];
-        T* c = C + r * ldc + j;
-        *c = (accumulate ? *c : T(0)) + alpha * acc;
-      }
+      for (int64_t j = j0; j < j_end; ++j) edge(r, j);
   }
-  (void)n_done;
   for (int64_t r = m_full; r < m; ++r)
-    for (int64_t j = 0; j < (Lower ? std::min(n, r + 1) : n); ++j) {
-      T acc = 0;
-      for (int64_t l = 0; l < k; ++l)
-        acc += (TransA ? A[l * lda + r] : A[r * lda + l]) * B[l * ldb + j];
-      T* c = C + r * ldc + j;
-      *c = (accumulate ? *c : T(0)) + alpha * acc;
-    }
+    for (int64_t j = 0; j < (Lower ? std::min(n, r + 1) : n); ++j) edge(r, j);
 }
 
 // Largest alpha in (0, 1] with v + alpha dv >= 0 (``ipm.max_step_to_boundary``).
@@ -407,7 +400,7 @@ struct Solver {
       }
       // Y = L^{-1} [Z_ux z_u]  (nu x (nx + 1)) by forward substitution, then
       // [K k] = -L^{-T} Y by backward substitution.
-      T* w0 = U.data();  // [Z_ux z_u] row i, then Y row i
+      T* w0 = U.data();  // scratch: row i of [Z_ux z_u] (U is filled below)
       for (int64_t i = 0; i < nu; ++i) {
         std::copy(&Z[(nx + i) * n], &Z[(nx + i) * n] + nx, w0);
         w0[nx] = zv[nx + i];
