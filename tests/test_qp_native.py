@@ -359,7 +359,7 @@ def test_failures_match_xla(name):
 
 
 # ------------------------------------------------------------------------------------------
-# Batches: the kernel loops over the vmapped axis, each robot on its own
+# Batches: the kernel shares the vmapped axis out over XLA's CPU threads, each robot on its own
 # ------------------------------------------------------------------------------------------
 
 
@@ -419,6 +419,22 @@ def test_failing_robot_is_isolated():
     clean = _solve_batch(_stack(good))
     for i in (0, 2):
         _assert_bitwise_equal(_index(batch, i), _index(clean, i))
+
+
+@needs_native
+def test_batch_over_threads_equals_single_solves():
+    """A batch larger than XLA's CPU thread pool at the locomotion size (the kernel shares the
+    robots out over the pool's threads, in no fixed order): each robot bit-identical to solving
+    it alone, a NaN robot among them included."""
+    qps = [_qp(LOCOMOTION, seed % 3 != 1, seed) for seed in range(11)]
+    A = np.array(qps[5].A)
+    A[2, 1, 1] = np.nan
+    qps[5] = _modified(qps[5], A=A)
+    batch = _solve_batch(_stack(qps))
+    assert int(batch.status[5]) == Status.NONFINITE
+    assert sum(int(s) == Status.SUCCESS for s in batch.status) == 10
+    for i, qp in enumerate(qps):
+        _assert_bitwise_equal(_index(batch, i), _solve(qp, options=OPTIONS["native"]))
 
 
 # ------------------------------------------------------------------------------------------

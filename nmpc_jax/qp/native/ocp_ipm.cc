@@ -8,16 +8,23 @@
 // The algorithm, its order of operations and every test are those of ``ipm._solve_qp`` (read
 // that docstring for the equations); the two agree to round-off and in their iteration counts
 // (tests/test_qp_native.py).  Leading batch dimensions (jax.vmap, vmap_method="broadcast_all")
-// are looped over here: one robot's failure never touches another's result.
+// are looped over here, the robots shared out over XLA's CPU thread pool (``parallel_for``):
+// each robot is solved by the same code on its own thread's work arrays, so its result does not
+// depend on the thread, the batch or the other robots, and one robot's failure never touches
+// another's result.
 //
 // Layout, per robot, row-major: Q (N+1, nx, nx), S (N, nu, nx), R (N, nu, nu), q (N+1, nx),
 // r (N, nu), A (N, nx, nx), B (N, nx, nu), b (N, nx), C (N, nc, nx), D (N, nc, nu), d (N, nc),
 // x0 (nx), warm start x (N+1, nx), u (N, nu), pi (N, nx), lam (N, nc), s (N, nc).
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
+#include <condition_variable>
 #include <cstdint>
 #include <limits>
+#include <memory>
+#include <mutex>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
@@ -650,6 +657,43 @@ void solve_one(const Problem<T>& p, const T* ws_x, const T* ws_u, const T* ws_pi
   std::copy(stats, stats + 3, out_stats);
 }
 
+// body(i) for i in [0, count): the calling thread and up to (pool threads - 1) tasks on XLA's
+// CPU thread pool take indices from one counter until none is left, then the caller waits for
+// the indices already taken.  It never waits for a task that has not started (the pool may be
+// busy, of size 1, or run tasks inline), so it cannot deadlock; a task that starts late finds no
+// index and ends, touching only the shared counters it co-owns.
+template <typename F>
+void parallel_for(ffi::ThreadPool& pool, int64_t count, F&& body) {
+  struct Shared {
+    std::atomic<int64_t> next{0}, done{0};
+    std::mutex m;
+    std::condition_variable cv;
+  };
+  const int64_t tasks = std::min<int64_t>(pool.num_threads(), count) - 1;
+  if (tasks <= 0) {
+    for (int64_t i = 0; i < count; ++i) body(i);
+    return;
+  }
+  auto shared = std::make_shared<Shared>();
+  auto* fn = &body;  // valid while an index is being worked on: the caller waits for those
+  auto work = [shared, fn, count]() {
+    for (int64_t i; (i = shared->next.fetch_add(1)) < count;) {
+      (*fn)(i);
+      if (shared->done.fetch_add(1) + 1 == count) {
+        std::lock_guard<std::mutex> lock(shared->m);
+        shared->cv.notify_all();
+      }
+    }
+  };
+  for (int64_t t = 0; t < tasks; ++t) {
+    auto task = work;
+    pool.Schedule(std::move(task));
+  }
+  work();
+  std::unique_lock<std::mutex> lock(shared->m);
+  shared->cv.wait(lock, [&] { return shared->done.load() == count; });
+}
+
 template <ffi::DataType DT>
 ffi::Error OcpIpm(ffi::Buffer<DT> Q, ffi::Buffer<DT> S, ffi::Buffer<DT> R, ffi::Buffer<DT> q,
                   ffi::Buffer<DT> r, ffi::Buffer<DT> A, ffi::Buffer<DT> B, ffi::Buffer<DT> b,
@@ -661,7 +705,7 @@ ffi::Error OcpIpm(ffi::Buffer<DT> Q, ffi::Buffer<DT> S, ffi::Buffer<DT> R, ffi::
                   ffi::ResultBuffer<ffi::S32> ostatus, ffi::ResultBuffer<ffi::S32> oits,
                   ffi::ResultBuffer<DT> ostats, int64_t max_iterations, double tol, double tau,
                   double warm_start_floor, double infeasibility_threshold,
-                  int64_t state_constraints, int64_t warm) {
+                  int64_t state_constraints, int64_t warm, ffi::ThreadPool pool) {
   using T = ffi::NativeType<DT>;
   auto qd = Q.dimensions();
   auto rd = R.dimensions();
@@ -672,7 +716,6 @@ ffi::Error OcpIpm(ffi::Buffer<DT> Q, ffi::Buffer<DT> S, ffi::Buffer<DT> R, ffi::
   const int64_t N = qd[qd.size() - 3] - 1;
   const int64_t nu = rd[rd.size() - 1];
   const int64_t nc = dd[dd.size() - 1];
-  Problem<T> p{N, nx, nu, nc, nx + nu};
   const int64_t per = (N + 1) * nx * nx;
   const int64_t batch = per ? static_cast<int64_t>(Q.element_count()) / per : 0;
   if (batch * per != static_cast<int64_t>(Q.element_count()) ||
@@ -680,7 +723,8 @@ ffi::Error OcpIpm(ffi::Buffer<DT> Q, ffi::Buffer<DT> S, ffi::Buffer<DT> R, ffi::
     return ffi::Error::InvalidArgument("ocp_ipm: inconsistent batch dimensions");
   Options o{max_iterations, tol, tau, warm_start_floor, infeasibility_threshold,
             state_constraints != 0, warm != 0};
-  for (int64_t i = 0; i < batch; ++i) {
+  parallel_for(pool, batch, [&](int64_t i) {
+    Problem<T> p{N, nx, nu, nc, nx + nu};
     p.Q = Q.typed_data() + i * per;
     p.S = S.typed_data() + i * N * nu * nx;
     p.R = R.typed_data() + i * N * nu * nu;
@@ -700,7 +744,7 @@ ffi::Error OcpIpm(ffi::Buffer<DT> Q, ffi::Buffer<DT> S, ffi::Buffer<DT> R, ffi::
                  olam->typed_data() + i * N * nc, os->typed_data() + i * N * nc,
                  ostatus->typed_data() + i, oits->typed_data() + i,
                  ostats->typed_data() + i * 3);
-  }
+  });
   return ffi::Error::Success();
 }
 
@@ -719,7 +763,8 @@ ffi::Error OcpIpm(ffi::Buffer<DT> Q, ffi::Buffer<DT> S, ffi::Buffer<DT> R, ffi::
       .Ret<ffi::Buffer<ffi::S32>>().Ret<ffi::Buffer<DT>>()                                \
       .Attr<int64_t>("max_iterations").Attr<double>("tol").Attr<double>("tau")            \
       .Attr<double>("warm_start_floor").Attr<double>("infeasibility_threshold")           \
-      .Attr<int64_t>("state_constraints").Attr<int64_t>("warm")
+      .Attr<int64_t>("state_constraints").Attr<int64_t>("warm")                            \
+      .Ctx<ffi::ThreadPool>()
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(NmpcOcpIpmF64, OcpIpm<ffi::F64>, NMPC_BIND(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(NmpcOcpIpmF32, OcpIpm<ffi::F32>, NMPC_BIND(ffi::F32));
