@@ -1,5 +1,11 @@
 """``latency``: one robot, per-tick RTI (prepare, feedback, fused step) and converged SQP over a
-closed-loop run, after a warm-up (which also compiles)."""
+closed-loop run, after a warm-up (which also compiles).
+
+``warm_repeats`` K > 0 also repeats each tick's RTI step K times on the same inputs right after
+its closed-loop call (``rti_step_warm_us``: the median of the repeats, per tick). The closed-loop
+call is the one a controller makes, after the plant, the generator and the SQP have run; the
+repeats find the tick's data and the solver's work arrays in cache. Their ratio, measured in one
+run, is the cost of the cold start."""
 
 from __future__ import annotations
 
@@ -19,7 +25,13 @@ class LatencyConfig:
     warmup: int = 10
     sqp: bool = True
     sqp_max_iterations: int = 50
+    warm_repeats: int = 0
     solver: common.SolverConfig = common.SolverConfig()
+
+    def __post_init__(self):
+        if self.ticks < 1 or self.warmup < 0 or self.warm_repeats < 0:
+            raise ValueError(f"need ticks >= 1, warmup >= 0 and warm_repeats >= 0, got "
+                             f"{self.ticks}, {self.warmup}, {self.warm_repeats}")
 
 
 def run_one(N: int, dtype: str, config: LatencyConfig, progress: bool = True) -> dict:
@@ -27,6 +39,10 @@ def run_one(N: int, dtype: str, config: LatencyConfig, progress: bool = True) ->
     loop = common.ClosedLoop(N, dtype, options)
 
     def on_tick(tick: common.Tick, record: dict) -> None:
+        if config.warm_repeats:
+            record["rti_step_warm_s"] = float(np.median([
+                common.timed(loop.rti_step, tick.ocp, tick.state, tick.x0, options=options)[1]
+                for _ in range(config.warm_repeats)]))
         if not config.sqp:
             return
         res, t_sqp = common.timed(loop.sqp, tick.ocp, tick.x0, tick.state.trajectory,
@@ -51,6 +67,11 @@ def run_one(N: int, dtype: str, config: LatencyConfig, progress: bool = True) ->
         "load_1min": common.summarize(col("load_1min")),
     }
     raw = ["prepare_s", "feedback_s", "rti_step_s", "qp_iterations", "status"]
+    if config.warm_repeats:
+        out["rti_step_warm_us"] = common.summarize(col("rti_step_warm_s"), 1e6)
+        out["rti_step_over_warm"] = common.summarize(
+            np.divide(col("rti_step_s"), col("rti_step_warm_s")))
+        raw.append("rti_step_warm_s")
     if config.sqp:
         raw += ["sqp_s", "sqp_iterations", "sqp_qp_iterations"]
     out["per_tick"] = {key: col(key) for key in raw}
@@ -71,7 +92,7 @@ def run(config: LatencyConfig, progress: bool = True) -> dict:
 
 
 def print_report(report: dict) -> None:
-    rows = []
+    rows, warm = [], []
     for r in report["results"]:
         sqp = r.get("sqp_us", {})
         rows.append([
@@ -81,9 +102,16 @@ def print_report(report: dict) -> None:
             sqp.get("median"), r.get("sqp_iterations", {}).get("median"),
             ",".join(f"{k}:{v}" for k, v in r["rti_status"].items()),
         ])
+        if "rti_step_warm_us" in r:
+            warm.append([r["N"], r["dtype"], r["rti_step_us"]["median"],
+                         r["rti_step_warm_us"]["median"], r["rti_step_over_warm"]["median"]])
     common.print_table(
         "latency, one robot (us; median over the ticks unless noted)",
         ["N", "dtype", "prepare", "feedback", "rti_step", "step min", "step max", "QP it",
          "QP it max", "SQP", "SQP it", "RTI status"],
         rows,
     )
+    if warm:
+        common.print_table(
+            "closed-loop RTI step against its warm repeats (us; medians over the ticks)",
+            ["N", "dtype", "rti_step", "warm repeats", "ratio (median per tick)"], warm)
