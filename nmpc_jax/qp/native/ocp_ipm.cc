@@ -232,13 +232,15 @@ struct Solver {
   // First column of G that can be nonzero: nx when C = 0 (no state constraints), else 0; the
   // products with G skip the zero block, exactly.
   int64_t g0 = 0;
+  // First row and column of the barrier term G^T Sigma G (set per solve).
+  int64_t barrier_lo = 0;
   // Residuals of the current iterate: r_dyn (N, nx), r_c (N, nc), grad (N, n), grad_n (nx).
   std::vector<T> r_dyn, r_c, grad, grad_n;
   // Riccati factor: P (N+1, nx, nx), the Cholesky factors L (N, nu, nu) of Z_uu with their
   // reciprocal diagonals (N, nu), [K k] (N, nu, nx + 1); p (N+1, nx).
   std::vector<T> P, Lf, Ld, Kk, pv;
-  // Work: H~ (N, n, n), step gradient (N, n), directions, scratch.
-  std::vector<T> Ht, hg, dx, du, ds, dlam, ds_aff, dlam_aff, target, w;
+  // Work: step gradient (N, n), directions, scratch.
+  std::vector<T> hg, dx, du, ds, dlam, ds_aff, dlam_aff, target, w;
   std::vector<T> PM, Z, zv, Y, U, tmp, Gs;
 
   void setup(const Problem<T>& prob) {
@@ -280,7 +282,7 @@ struct Solver {
     r_dyn.resize(N * nx); r_c.resize(N * nc); grad.resize(N * n); grad_n.resize(nx);
     P.resize((N + 1) * nx * nx); Lf.assign(N * nu * nu, T(0)); Ld.resize(N * nu); Kk.resize(N * nu * (nx + 1));
     pv.resize((N + 1) * nx);
-    Ht.resize(N * n * n); hg.resize(N * n); dx.resize((N + 1) * nx); du.resize(N * nu);
+    hg.resize(N * n); dx.resize((N + 1) * nx); du.resize(N * nu);
     ds.resize(N * nc); dlam.resize(N * nc); ds_aff.resize(N * nc); dlam_aff.resize(N * nc);
     target.resize(N * nc); w.resize(N * nc);
     PM.resize(nx * n); Z.resize(n * n); zv.resize(n); Y.resize(nu * (nx + 1));
@@ -356,8 +358,10 @@ struct Solver {
     }
   }
 
-  // ``riccati.factorize`` on (Ht, hg, Q_N, grad_n, M, r_dyn): P, L_inv, [K k] and p.
-  void factorize() {
+  // ``riccati.factorize`` on (H~, hg, Q_N, grad_n, M, r_dyn): P, L_inv, [K k] and p, with
+  // H~_k = H_k + G_k^T diag(lam_k / s_k) G_k (from row and column ``barrier_lo`` on) formed in
+  // Z stage by stage.
+  void factorize(const Iterate<T>& it) {
     const int64_t N = p.N, nx = p.nx, nu = p.nu, n = p.n, w1 = nx + 1;
     const T* QN = p.Q + N * nx * nx;
     std::copy(QN, QN + nx * nx, &P[N * nx * nx]);
@@ -367,10 +371,21 @@ struct Solver {
       const T* Pn = &P[(k + 1) * nx * nx];
       const T* pn = &pv[(k + 1) * nx];
       const T* Mk = &M[k * nx * n];
-      // Z = H~_k + M_k^T (P M_k), lower triangle (all that is read below).
+      // Z = H~_k + M_k^T (P M_k), lower triangle (all that is read below; the upper triangle
+      // of Z is left stale).
       gemm<T, false>(nx, n, nx, T(1), Pn, nx, Mk, n, PM.data(), n, false);
-      const T* Hk = &Ht[k * n * n];
+      const T* Hk = &H[k * n * n];
       std::copy(Hk, Hk + n * n, Z.begin());
+      const int64_t lo = barrier_lo, nc = p.nc;
+      if (nc && lo < n) {
+        for (int64_t c = 0; c < nc; ++c) {
+          const int64_t j = k * nc + c;
+          const T sig = it.lam[j] / it.s[j];
+          for (int64_t a = lo; a < n; ++a) Gs[c * n + a] = sig * G[j * n + a];
+        }
+        gemm<T, true, true>(n - lo, n - lo, nc, T(1), &G[k * nc * n + lo], n, Gs.data() + lo, n,
+                            &Z[lo * n + lo], n, true);
+      }
       gemm<T, true, true>(n, n, nx, T(1), Mk, n, PM.data(), n, Z.data(), n, true);
       // z = h_k + M_k^T (P b_k + p)
       mv(Pn, &r_dyn[k * nx], Pb, nx, nx, false);
@@ -575,25 +590,16 @@ void solve_one(const Problem<T>& p, const T* ws_x, const T* ws_u, const T* ws_pi
   int32_t status = !data_ok ? kNonfinite : (converged(stats) ? kSuccess : kRunning);
   int32_t k_it = 0;
   while (status == kRunning) {
-    // H~ = H + G^T Sigma G (inputs block only without state constraints).
-    std::copy(sv.H.begin(), sv.H.end(), sv.Ht.begin());
-    const int64_t lo = std::max<int64_t>(o.state_constraints ? 0 : nx, sv.g0);
-    for (int64_t k = 0; k < N && nc; ++k) {
-      for (int64_t c = 0; c < nc; ++c) {
-        const int64_t j = k * nc + c;
-        const T sig = it.lam[j] / it.s[j];
-        for (int64_t a = lo; a < n; ++a) sv.Gs[c * n + a] = sig * sv.G[j * n + a];
-      }
-      gemm<T, true>(n - lo, n - lo, nc, T(1), &sv.G[k * nc * n + lo], n, sv.Gs.data() + lo, n,
-                    &sv.Ht[k * n * n + lo * n + lo], n, true);
-    }
+    // The barrier Hessian H~ = H + G^T Sigma G is formed stage by stage inside ``factorize``
+    // (from columns ``lo`` on: the inputs block only without state constraints).
+    sv.barrier_lo = std::max<int64_t>(o.state_constraints ? 0 : nx, sv.g0);
     T mu = 0;
     for (int64_t i = 0; i < nct; ++i) mu += it.s[i] * it.lam[i];
     mu /= denom;
 
     // Predictor (target 0), the factorisation fused with its vector pass.
     sv.step_gradient(it, nullptr);
-    sv.factorize();
+    sv.factorize(it);
     sv.forward_and_slacks(it, nullptr, sv.ds_aff.data(), sv.dlam_aff.data());
     const T alpha_aff = nmin(max_step(it.s.data(), sv.ds_aff.data(), nct),
                              max_step(it.lam.data(), sv.dlam_aff.data(), nct));
