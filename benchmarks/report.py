@@ -53,8 +53,14 @@ def _latency(r: dict) -> list[str]:
     for x in r["results"]:
         cmd = (f"nmpc-bench latency{_device_flag(r)} --N {x['N']} --dtype {x['dtype']} "
                f"--ticks {c['ticks']} --warmup {c['warmup']}"
-               f"{'' if c['sqp'] else ' --no-sqp'}{_solver_flags(c)}")
+               f"{'' if c['sqp'] else ' --no-sqp'}"
+               f"{' --warm-repeats %d' % c['warm_repeats'] if c.get('warm_repeats') else ''}"
+               f"{_solver_flags(c)}")
         s = x["rti_step_us"]
+        warm = x.get("rti_step_warm_us")
+        warm_cell = "" if not warm else (
+            f"; warm repeats {_f(warm['median'])}, closed loop / warm "
+            f"{x['rti_step_over_warm']['median']:.2f}")
         sqp = x.get("sqp_us")
         sqp_cell = "–" if not sqp else (f"{_f(sqp['median'])} ({_f(sqp['min'])}–"
                                         f"{_f(sqp['max'])})")
@@ -62,7 +68,7 @@ def _latency(r: dict) -> list[str]:
         lines.append(
             f"| {x['N']} | {x['dtype']} | {_f(x['prepare_us']['median'])} | "
             f"{_f(x['feedback_us']['median'])} | {_f(s['median'])} ({_f(s['min'])}–"
-            f"{_f(s['max'])}) | {_f(x['qp_iterations']['median'])} "
+            f"{_f(s['max'])}){warm_cell} | {_f(x['qp_iterations']['median'])} "
             f"({x['qp_iterations']['max']:.0f}) | {sqp_cell} | {_f(sqp_it)} | "
             f"{', '.join(f'{k} {v}' for k, v in x['rti_status'].items())} | `{cmd}` |")
     return lines

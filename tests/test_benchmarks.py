@@ -96,7 +96,9 @@ def test_latency_report_schema(tmp_path):
     assert sum(row["rti_status"].values()) == 3
     with pytest.raises(ValueError, match="warm_repeats"):
         latency.LatencyConfig(warm_repeats=-1)
-    assert "| 10 | float64 |" in report.markdown([rep])
+    table = report.markdown([rep])
+    assert "| 10 | float64 |" in table
+    assert "warm repeats" in table and "--warm-repeats 2" in table
 
 
 def test_phases_breakdown():
