@@ -589,10 +589,10 @@ void solve_one(const Problem<T>& p, const T* ws_x, const T* ws_u, const T* ws_pi
   if (!data_ok) std::fill(it.pi.begin(), it.pi.end(), T(0));
   int32_t status = !data_ok ? kNonfinite : (converged(stats) ? kSuccess : kRunning);
   int32_t k_it = 0;
+  // The barrier Hessian H~ = H + G^T Sigma G is formed stage by stage inside ``factorize``, from
+  // row and column ``barrier_lo`` on (the inputs block only without state constraints).
+  sv.barrier_lo = std::max<int64_t>(o.state_constraints ? 0 : nx, sv.g0);
   while (status == kRunning) {
-    // The barrier Hessian H~ = H + G^T Sigma G is formed stage by stage inside ``factorize``
-    // (from columns ``lo`` on: the inputs block only without state constraints).
-    sv.barrier_lo = std::max<int64_t>(o.state_constraints ? 0 : nx, sv.g0);
     T mu = 0;
     for (int64_t i = 0; i < nct; ++i) mu += it.s[i] * it.lam[i];
     mu /= denom;
