@@ -183,7 +183,11 @@ def _chain_point(N: int, k: int, dtype, repeats: int, dependent: bool) -> dict:
         def body(c, a):
             outs = []
             for j in range(a.shape[0]):
-                outs.append(a[j] @ (outs[-1] if dependent and outs else c))
+                # The barrier keeps each product its own kernel: without it XLA's GPU fusion
+                # turns a dependent chain into one fusion that recomputes every producer (its
+                # compile did not end in 200 s at 8 products).
+                outs.append(jax.lax.optimization_barrier(
+                    a[j] @ (outs[-1] if dependent and outs else c)))
             return outs[-1], jnp.stack([o[0] for o in outs])
         return jax.lax.scan(body, v, m)
 

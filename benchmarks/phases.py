@@ -158,6 +158,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--kernel", choices=("auto", "xla", "native"), default="auto",
                         help="IPMOptions.kernel (xla: XLA's IPM, whose kernels the profile lists; "
                              "auto / native on a CPU: the native IPM, one ffi_call per step)")
+    parser.add_argument("--riccati", choices=("sequential", "parallel"), default="sequential",
+                        help="IPMOptions.riccati: sequential scans or associative scans")
     args = parser.parse_args(argv)
     if args.N < 2 or args.repeats < 1:
         parser.error("--N must be >= 2 and --repeats >= 1")
@@ -172,7 +174,7 @@ def main(argv: list[str] | None = None) -> dict:
     jax.config.update("jax_enable_x64", True)
     from benchmarks import common
 
-    out = run(args.N, args.dtype, args.repeats, solver=common.SolverConfig(kernel=args.kernel),
+    out = run(args.N, args.dtype, args.repeats, solver=common.SolverConfig(kernel=args.kernel, riccati=args.riccati),
               profile_steps=args.profile)
     text = json.dumps(out, indent=2)
     if args.json:
