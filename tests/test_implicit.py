@@ -12,6 +12,7 @@ The random QPs have active constraints (``random_qp(..., active=True)``).
 from __future__ import annotations
 
 import functools
+import zlib
 
 import jax
 import jax.numpy as jnp
@@ -367,19 +368,25 @@ def test_rti_gradient_matches_central_differences(rti_case, name):
     p, fn = rti_case
     (_, res), (g_ocp, g_x0) = fn(p.ocp, p.x0)
     assert int(res.status) == Status.SUCCESS
-    rng = np.random.default_rng(abs(hash(name)) % 2 ** 32)
+    rng = np.random.default_rng(zlib.crc32(name.encode()))   # the same direction every run
     if name == "x0":
         v = jnp.asarray(rng.normal(size=12)) * 0.01
         f = lambda e: float(fn(p.ocp, p.x0 + e * v)[0][0])  # noqa: E731
-        analytic = float(jnp.vdot(g_x0, v))
+        grad = g_x0
     else:
         get, put, scale = RTI_FIELDS[name]
         base = get(p.ocp)
         v = jnp.asarray(rng.normal(size=base.shape)) * scale
         f = lambda e: float(fn(put(p.ocp, base + e * v), p.x0)[0][0])  # noqa: E731
-        analytic = float(jnp.vdot(get(g_ocp), v))
+        grad = get(g_ocp)
+    analytic = float(jnp.vdot(grad, v))
     fd = (f(EPS) - f(-EPS)) / (2 * EPS)
-    assert _rel(analytic, fd) <= 1e-4, (analytic, fd)
+    # Relative to the derivative along this direction, or to its typical size along a random
+    # direction (|g| |v| / sqrt(n)) where this one happens to be nearly orthogonal to g: there
+    # the difference quotient's own error, not the gradient's, would dominate a relative test.
+    # Measured: errors of 1e-10 to 1e-6 of that size; a wrong gradient is off by far more.
+    typical = float(jnp.linalg.norm(grad) * jnp.linalg.norm(v)) / np.sqrt(v.size)
+    assert abs(analytic - fd) <= 1e-4 * max(abs(fd), typical), (analytic, fd, typical)
 
 
 # ------------------------------------------------------------------------------------------
