@@ -25,8 +25,13 @@ def pytest_collection_modifyitems(config, items):
 
     for item in items:
         module = item.module.__name__ if item.module is not None else item.nodeid
-        if module.rsplit(".", 1)[-1] not in SPREAD_MODULES:
-            item.add_marker(pytest.mark.xdist_group(module))
+        name = module.rsplit(".", 1)[-1]
+        if name not in SPREAD_MODULES:
+            item.add_marker(pytest.mark.xdist_group(SHARED_GROUPS.get(name, name)))
 
 
 SPREAD_MODULES = {"test_notebooks"}
+# Modules that run one compiled program between them go to one worker, where the second finds
+# it in the process (``sweep.runner``'s cache of compiled chunks): test_sharding's one-device
+# run is test_sweep's push_64 chunk.
+SHARED_GROUPS = {"test_sharding": "test_sweep"}

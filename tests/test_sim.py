@@ -45,9 +45,10 @@ def setup():
     ]
     controllers = [stand, walk]
     stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
-    batched = jax.jit(jax.vmap(run))(stack(trials), stack(controllers))
+    program = jax.jit(jax.vmap(run))
+    batched = program(stack(trials), stack(controllers))
     jax.block_until_ready(batched)
-    return m, jax.jit(run), trials, controllers, batched
+    return m, jax.jit(run), trials, controllers, batched, program
 
 
 def _trial(log, i):
@@ -55,7 +56,7 @@ def _trial(log, i):
 
 
 def test_standing_holds_height(setup):
-    _, _, _, _, batched = setup
+    _, _, _, _, batched, _ = setup
     log = _trial(batched, 0)
     z = np.asarray(log.qpos_base[:, 2])
     nominal = z[0]
@@ -68,7 +69,7 @@ def test_standing_holds_height(setup):
 
 
 def test_short_crawl_walks_without_falling(setup):
-    _, _, _, _, batched = setup
+    _, _, _, _, batched, _ = setup
     log = _trial(batched, 1)
     s = rollout.summarize(log)
     assert not s["fell"], s
@@ -85,7 +86,7 @@ def test_short_crawl_walks_without_falling(setup):
 def test_terrain_boxes_per_trial(setup):
     # One vmapped program, two box layouts: the crawler's front feet stand on its pallet (and
     # the plan put them there), the standing robot's parked boxes change nothing.
-    m, single, _, controllers, batched = setup
+    m, single, _, controllers, batched, _ = setup
     crawl, standing = _trial(batched, 1), _trial(batched, 0)
     r = float(m.geom_size[model.model_indices(m).foot_geoms[0], 0])
     feet_z = np.asarray(crawl.foot_positions[-1, :, 2])
@@ -101,8 +102,24 @@ def test_terrain_boxes_per_trial(setup):
         jax.eval_shape(single, rollout.make_trial(), controllers[0])
 
 
+def test_batch_order_does_not_change_a_trial(setup):
+    # The same compiled batch program on the trials in the other order: each robot's log is
+    # its own, whatever robot shares its batch (the standing robot and the pushed crawler).
+    _, _, trials, controllers, batched, program = setup
+    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+    swapped = program(stack(trials[::-1]), stack(controllers[::-1]))
+    for i in range(2):
+        for name, a, b in zip(batched._fields, _trial(batched, i), _trial(swapped, 1 - i)):
+            np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), atol=1e-9,
+                                       rtol=0, err_msg=f"trial {i}, {name}")
+
+
+@pytest.mark.slow
 def test_vmap_equals_single_trials(setup):
-    _, single, trials, controllers, batched = setup
+    # Slow: compiles the unbatched closed loop, a second program as large as the batch's (about
+    # 100 s on a 2-core CI machine); test_batch_order_does_not_change_a_trial covers cross-talk
+    # within a batch on the fixture's program.
+    _, single, trials, controllers, batched, _ = setup
     for i, (trial, controller) in enumerate(zip(trials, controllers)):
         alone = single(trial, controller)
         for name, a, b in zip(alone._fields, alone, _trial(batched, i)):
@@ -117,7 +134,7 @@ def test_mujoco_c_path_equals_mjx(setup):
     # crawl trial (friction 0.9, trunk mass x 1.03) the logs agree with the MJX batch.
     from nmpc_jax.sim.mujoco_c import make_mujoco_rollout
 
-    m, _, trials, controllers, batched = setup
+    m, _, trials, controllers, batched, _ = setup
     ticks = 6
     run_c = make_mujoco_rollout(m, rollout.SimConfig(ticks=TICKS, log_every=2))
     log_c = run_c(trials[1], controllers[1], ticks=ticks)
