@@ -5,8 +5,8 @@ and ``throughput`` use) this times, each jitted on its own and each call ended b
 ``block_until_ready``: ``rti.rti_step``, ``rti.prepare`` and ``rti.feedback`` on the same
 inputs, and the pieces of one IPM iteration (``qp.ipm``) on that tick's QP at its solution's
 multipliers and slacks: the barrier Hessian H~ = H + D^T Sigma D, the Riccati factorisation
-(with its first vector pass), a second vector pass, a forward pass, and the residual
-measurement (with its costate scan).  A near-empty jitted call gives the dispatch cost.
+(with its first vector pass), a second vector pass, a forward pass (the sweeps of the
+``--riccati`` backend), and the residual measurement (with its costate scan).  A near-empty jitted call gives the dispatch cost.
 
     python -m benchmarks.phases --N 50 --dtype float64 --repeats 300      # JSON on stdout
     python -m benchmarks.phases --profile 20 --kernel xla   # also: the RTI step's kernels by kind
@@ -49,7 +49,7 @@ def run(N: int, dtype: str, repeats: int, warm_ticks: int = 10, solver=None,
     import jax.numpy as jnp
 
     from benchmarks import common
-    from nmpc_jax.qp import ipm, riccati
+    from nmpc_jax.qp import ipm
 
     solver = common.SolverConfig() if solver is None else solver
     loop = common.ClosedLoop(N, dtype, solver.options())
@@ -68,14 +68,16 @@ def run(N: int, dtype: str, repeats: int, warm_ticks: int = 10, solver=None,
         barrier = jnp.einsum("kci,kcj->kij", qp.D * (lam / s)[..., None], qp.D)
         return st.H.at[:, nx:, nx:].add(barrier)
 
+    # The LQ sweeps of the solver's backend (``--riccati``): sequential or associative scans.
+    lq = ipm.RICCATI_BACKENDS[solver.riccati]
     h_tilde = jax.jit(barrier_hessian)(st, qp, it.lam, it.s)
-    factorize = jax.jit(riccati.factorize)
+    factorize = jax.jit(lq.factorize)
     factor, vector = factorize(h_tilde, st.g, qp.Q[-1], qp.q[-1], st.M, qp.b)
     pieces = {
         "barrier_hessian": (jax.jit(barrier_hessian), st, qp, it.lam, it.s),
         "factorize": (factorize, h_tilde, st.g, qp.Q[-1], qp.q[-1], st.M, qp.b),
-        "solve_vector": (jax.jit(riccati.solve_vector), factor, st.g, qp.q[-1], st.M, qp.b),
-        "forward": (jax.jit(riccati.forward), factor, vector, st.M, qp.b, qp.x0),
+        "solve_vector": (jax.jit(lq.solve_vector), factor, st.g, qp.q[-1], st.M, qp.b),
+        "forward": (jax.jit(lq.forward), factor, vector, st.M, qp.b, qp.x0),
         "measure": (jax.jit(lambda qp, st, it: ipm._measure(qp, st, it, 1)), qp, st, it),
         "dispatch": (jax.jit(lambda a: a + 1.0), tick.x0),
     }
@@ -84,7 +86,7 @@ def run(N: int, dtype: str, repeats: int, warm_ticks: int = 10, solver=None,
         "prepare": (lambda: loop.prepare(tick.ocp, tick.state, options=options),),
         "feedback": (lambda: loop.feedback(prepared, tick.x0, options=options),),
     }
-    out = {"N": N, "dtype": dtype, "repeats": repeats,
+    out = {"N": N, "dtype": dtype, "repeats": repeats, "riccati": solver.riccati,
            "qp_iterations": int(result.stats.iterations),
            "machine": common.machine_info(), "phases": {}, "ipm_pieces": {}}
     for name, (fn, *args) in phases.items():
@@ -174,7 +176,8 @@ def main(argv: list[str] | None = None) -> dict:
     jax.config.update("jax_enable_x64", True)
     from benchmarks import common
 
-    out = run(args.N, args.dtype, args.repeats, solver=common.SolverConfig(kernel=args.kernel, riccati=args.riccati),
+    solver = common.SolverConfig(kernel=args.kernel, riccati=args.riccati)
+    out = run(args.N, args.dtype, args.repeats, solver=solver,
               profile_steps=args.profile)
     text = json.dumps(out, indent=2)
     if args.json:
