@@ -201,21 +201,38 @@ def _chain_point(N: int, k: int, dtype, repeats: int, dependent: bool) -> dict:
             "loop_steps": count.loop_steps, "s": t}
 
 
+def fit_launch_costs(rows: list) -> dict:
+    """Least-squares s = kernels x s_per_kernel + loop_steps x s_per_loop_step over ``rows``
+    (dicts with "kernels", "loop_steps", "s"); ``determined`` is False where the kernels
+    (nearly) follow the loop steps, so that the split between the two costs is set by noise:
+    the smaller singular value of the column-normalised counts below 1 % of the larger (GPU
+    scans of independent products, fused into one kernel: 0.16 %; the chains of dependent
+    products: 23-33 %)."""
+    a = np.array([[r["kernels"], r["loop_steps"]] for r in rows], float)
+    y = np.array([r["s"] for r in rows], float)
+    (per_kernel, per_step), *_ = np.linalg.lstsq(a, y, rcond=None)
+    scaled = a / np.linalg.norm(a, axis=0)
+    singular = np.linalg.svd(scaled, compute_uv=False)
+    return {"s_per_kernel": float(per_kernel), "s_per_loop_step": float(per_step),
+            "determined": bool(singular[-1] > 1e-2 * singular[0])}
+
+
 def measure_launch_costs(N: int, dtype, repeats: int, chain=(2, 8, 16)) -> dict:
     """Fixed cost of a loop step and of a kernel on this device (module docstring): the
     least-squares fit s = kernels x s_per_kernel + loop_steps x s_per_loop_step over scans of
     N and 2 N steps with dependent and with independent products; the smaller per-kernel
-    cost of the two kinds is kept."""
+    cost of the two kinds whose fit is determined (``fit_launch_costs``) is kept."""
     points, fits = [], {}
     for dependent in (True, False):
         rows = [_chain_point(n, k, dtype, repeats, dependent) for n in (N, 2 * N) for k in chain]
-        a = np.array([[r["kernels"], r["loop_steps"]] for r in rows], float)
-        y = np.array([r["s"] for r in rows])
-        (per_kernel, per_step), *_ = np.linalg.lstsq(a, y, rcond=None)
-        fits["dependent" if dependent else "independent"] = {
-            "s_per_kernel": float(per_kernel), "s_per_loop_step": float(per_step)}
+        fits["dependent" if dependent else "independent"] = fit_launch_costs(rows)
         points += rows
-    best = min(fits.values(), key=lambda f: f["s_per_kernel"])
+    # A fit counts where the scans separate the two costs and neither comes out negative (on a
+    # GPU, XLA fuses the independent products into one kernel whatever their number, so that
+    # chain's kernels only follow its loop steps).
+    usable = [f for f in fits.values() if f["determined"] and f["s_per_loop_step"] >= 0
+              and f["s_per_kernel"] > 0] or list(fits.values())
+    best = min(usable, key=lambda f: f["s_per_kernel"])
     return {"N": N, "points": points, "fits": fits,
             "s_per_kernel": max(best["s_per_kernel"], 0.0),
             "s_per_loop_step": max(best["s_per_loop_step"], 0.0)}

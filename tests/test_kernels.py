@@ -64,3 +64,17 @@ def test_launch_costs_and_floor():
     assert set(costs["fits"]) == {"dependent", "independent"}
     floor = kernels.launch_floor({"kernels": 1000, "loop_steps": 10}, costs)
     assert floor == pytest.approx(1000 * costs["s_per_kernel"] + 10 * costs["s_per_loop_step"])
+
+
+def test_launch_cost_fit_recovers_costs_and_flags_proportional_counts():
+    rows = [{"kernels": k, "loop_steps": n, "s": 2e-6 * k + 15e-6 * n}
+            for n in (50, 100) for k in (250, 550, 950)]
+    fit = kernels.fit_launch_costs(rows)
+    assert fit["determined"]
+    assert fit["s_per_kernel"] == pytest.approx(2e-6)
+    assert fit["s_per_loop_step"] == pytest.approx(15e-6)
+    # Kernels that only follow the loop steps (the GPU fuses independent products into one
+    # kernel): any split of the time between the two costs fits, so the fit is not determined.
+    fused = [{"kernels": 5 * n + 4, "loop_steps": n, "s": 20e-6 * n + 1e-6 * k}
+             for n in (50, 100) for k in (2, 8, 16)]
+    assert not kernels.fit_launch_costs(fused)["determined"]
