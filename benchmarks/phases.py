@@ -6,7 +6,8 @@ and ``throughput`` use) this times, each jitted on its own and each call ended b
 inputs, and the pieces of one IPM iteration (``qp.ipm``) on that tick's QP at its solution's
 multipliers and slacks: the barrier Hessian H~ = H + D^T Sigma D, the Riccati factorisation
 (with its first vector pass), a second vector pass, a forward pass (the sweeps of the
-``--riccati`` backend), and the residual measurement (with its costate scan).  A near-empty jitted call gives the dispatch cost.
+``--riccati`` backend), and the residual measurement (with its costate scan).  A near-empty
+jitted call gives the dispatch cost.
 
     python -m benchmarks.phases --N 50 --dtype float64 --repeats 300      # JSON on stdout
     python -m benchmarks.phases --profile 20 --kernel xla   # also: the RTI step's kernels by kind

@@ -27,6 +27,10 @@ PARKED = terrain.Box(jnp.asarray([[100.0, 0.0], [101.0, 0.0]]), jnp.full((2, 2),
                      jnp.full((2,), 0.05), jnp.zeros(2))
 
 
+def _stack(trees):
+    return jax.tree.map(lambda *a: jnp.stack(a), *trees)
+
+
 @pytest.fixture(scope="module")
 def setup():
     m = model.box_scene(2)
@@ -44,9 +48,8 @@ def setup():
                            friction=0.9, mass_scale=1.03, boxes=PALLET),
     ]
     controllers = [stand, walk]
-    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
     program = jax.jit(jax.vmap(run))
-    batched = program(stack(trials), stack(controllers))
+    batched = program(_stack(trials), _stack(controllers))
     jax.block_until_ready(batched)
     return m, jax.jit(run), trials, controllers, batched, program
 
@@ -106,8 +109,7 @@ def test_batch_order_does_not_change_a_trial(setup):
     # The same compiled batch program on the trials in the other order: each robot's log is
     # its own, whatever robot shares its batch (the standing robot and the pushed crawler).
     _, _, trials, controllers, batched, program = setup
-    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
-    swapped = program(stack(trials[::-1]), stack(controllers[::-1]))
+    swapped = program(_stack(trials[::-1]), _stack(controllers[::-1]))
     for i in range(2):
         for name, a, b in zip(batched._fields, _trial(batched, i), _trial(swapped, 1 - i)):
             np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), atol=1e-9,
