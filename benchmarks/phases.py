@@ -69,7 +69,8 @@ def run(N: int, dtype: str, repeats: int, warm_ticks: int = 10, solver=None,
         barrier = jnp.einsum("kci,kcj->kij", qp.D * (lam / s)[..., None], qp.D)
         return st.H.at[:, nx:, nx:].add(barrier)
 
-    # The LQ sweeps of the solver's backend (``--riccati``): sequential or associative scans.
+    # The LQ sweeps of the solver's backend (``--riccati``): sequential or associative scans, or
+    # fused kernels.
     lq = ipm.RICCATI_BACKENDS[solver.riccati]
     h_tilde = jax.jit(barrier_hessian)(st, qp, it.lam, it.s)
     factorize = jax.jit(lq.factorize)
@@ -79,7 +80,7 @@ def run(N: int, dtype: str, repeats: int, warm_ticks: int = 10, solver=None,
         "factorize": (factorize, h_tilde, st.g, qp.Q[-1], qp.q[-1], st.M, qp.b),
         "solve_vector": (jax.jit(lq.solve_vector), factor, st.g, qp.q[-1], st.M, qp.b),
         "forward": (jax.jit(lq.forward), factor, vector, st.M, qp.b, qp.x0),
-        "measure": (jax.jit(lambda qp, st, it: ipm._measure(qp, st, it, 1)), qp, st, it),
+        "measure": (jax.jit(lambda qp, st, it: ipm._measure(qp, st, it, 1, lq)), qp, st, it),
         "dispatch": (jax.jit(lambda a: a + 1.0), tick.x0),
     }
     phases = {
@@ -161,8 +162,10 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--kernel", choices=("auto", "xla", "native"), default="auto",
                         help="IPMOptions.kernel (xla: XLA's IPM, whose kernels the profile lists; "
                              "auto / native on a CPU: the native IPM, one ffi_call per step)")
-    parser.add_argument("--riccati", choices=("sequential", "parallel"), default="sequential",
-                        help="IPMOptions.riccati: sequential scans or associative scans")
+    parser.add_argument("--riccati", choices=("sequential", "parallel", "pallas"),
+                        default="sequential",
+                        help="IPMOptions.riccati: sequential scans, associative scans or fused "
+                             "kernels")
     args = parser.parse_args(argv)
     if args.N < 2 or args.repeats < 1:
         parser.error("--N must be >= 2 and --repeats >= 1")

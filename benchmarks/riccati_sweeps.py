@@ -1,5 +1,6 @@
-"""Per-sweep times of the Riccati backends (``qp.riccati`` vs ``qp.riccati_parallel``) and of the
-batched 12 x 12 kernels they use, for B robots x N = 50 stages (random SPD stages, float32):
+"""Per-sweep times of the Riccati backends (``qp.riccati``, ``qp.riccati_parallel``,
+``qp.riccati_pallas``) and of the batched 12 x 12 kernels they use, for B robots x N = 50 stages
+(random SPD stages, float32):
 
     python -m benchmarks.riccati_sweeps 1 65536       # B values; one JSON line per B
 
@@ -18,7 +19,7 @@ import numpy as np
 from jax.scipy.linalg import solve_triangular
 
 from nmpc_jax.qp import riccati
-from nmpc_jax.qp import riccati_parallel
+from nmpc_jax.qp import riccati_pallas, riccati_parallel
 
 N, NX, NU = 50, 12, 12
 
@@ -52,7 +53,8 @@ def sweep_times(batch: int) -> dict:
     H, h, Q_N, q_N, M, b = random_lq(batch)
     x0 = b[:, 0]
     out = {"batch": batch, "N": N}
-    for name, lq in (("sequential", riccati), ("parallel", riccati_parallel)):
+    for name, lq in (("sequential", riccati), ("parallel", riccati_parallel),
+                     ("pallas", riccati_pallas)):
         factorize = jax.jit(jax.vmap(lq.factorize))
         factor, vector = factorize(H, h, Q_N, q_N, M, b)
         out[f"{name}_factorize_s"] = median_time(factorize, H, h, Q_N, q_N, M, b)

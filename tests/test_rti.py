@@ -113,9 +113,10 @@ def test_shift_moves_the_plan_by_one_stage(base):
     np.testing.assert_array_equal(shifted.qp_iterate.lam[:-1], new_state.qp_iterate.lam[1:])
 
 
-@pytest.mark.parametrize("riccati", ["sequential", "parallel"])
+@pytest.mark.parametrize("riccati", ["sequential", "parallel", "pallas"])
 def test_float32_rti_stays_close_to_float64(base, riccati):
-    """float32 RTI on either Riccati backend (qp.riccati / qp.riccati_parallel) vs float64."""
+    """float32 RTI on each Riccati backend (qp.riccati / riccati_parallel / riccati_pallas) vs
+    float64."""
     options32 = dataclasses.replace(OPTIONS, qp=dataclasses.replace(OPTIONS.qp, riccati=riccati))
 
     def cast(tree):

@@ -69,7 +69,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nmpc_jax.qp import riccati, riccati_parallel
+from nmpc_jax.qp import riccati, riccati_pallas, riccati_parallel
 from nmpc_jax.qp.types import OCPQP, QPIterate, QPSolution
 from nmpc_jax.types import Array, Status
 
@@ -125,7 +125,7 @@ def _kkt_matvec(p: _KKTPoint, y):
 
 
 # The LQ sweeps by IPMOptions.riccati: same signatures (factorize, solve_vector, forward).
-LQ_BACKENDS = {"sequential": riccati, "parallel": riccati_parallel}
+LQ_BACKENDS = {"sequential": riccati, "parallel": riccati_parallel, "pallas": riccati_pallas}
 
 
 def _condensed_solver(p: _KKTPoint, unroll: int, backend: str = "sequential"):

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from nmpc_jax.precision import full_precision
-from nmpc_jax.qp import implicit, native, riccati, riccati_parallel
+from nmpc_jax.qp import implicit, native, riccati
 from nmpc_jax.qp.types import OCPQP, QPIterate, QPSolution
 from nmpc_jax.types import Array, SolverStats, Status
 
@@ -53,8 +53,10 @@ class IPMOptions:
     riccati:                "sequential" (``qp.riccati``: scans of depth N, least work; CPU and
                             big batches) or "parallel" (``qp.riccati_parallel``: associative
                             scans of depth ~2 log2 N at several times the work; one robot on a
-                            GPU, where a sequential scan step costs ~16 us of launch latency).
-                            Same result to round-off.
+                            GPU, where a sequential scan step costs ~16 us of launch latency)
+                            or "pallas" (``qp.riccati_pallas``: each sweep one fused GPU kernel,
+                            sequential over the stages in registers; interpreted, slowly, off a
+                            GPU).  Same result to round-off.
     state_constraints:      False when the rows do not involve the states (C = 0, as in the RTI's
                             QP (21), whose constraints act on the forces only): the barrier term
                             G^T Sigma G of the Newton matrix is then formed on the input block
@@ -146,7 +148,7 @@ def _stage_z(it: QPIterate) -> Array:
 
 
 def _costates(qp: OCPQP, grad_x: Array, lam: Array, x_n: Array, unroll: int,
-              parallel: bool = False) -> Array:
+              lq=riccati) -> Array:
     """Dynamics multipliers (N, nx) that satisfy the state rows of stationarity exactly:
     pi_{N-1} = Q_N x_N + q_N,  pi_{k-1} = (H z + g)_x,k - C_k^T lam_k + A_k^T pi_k.
 
@@ -156,8 +158,9 @@ def _costates(qp: OCPQP, grad_x: Array, lam: Array, x_n: Array, unroll: int,
     """
     g_x = grad_x - _mtv(qp.C, lam)
     pi_last = qp.Q[-1] @ x_n + qp.q[-1]
-    if parallel:
-        pis = riccati_parallel.affine_backward(jnp.swapaxes(qp.A[1:], -1, -2), g_x[1:], pi_last)
+    if lq is not riccati:
+        # The backend's affine recursion (an associative scan, or one kernel).
+        pis = lq.affine_backward(jnp.swapaxes(qp.A[1:], -1, -2), g_x[1:], pi_last)
         return jnp.concatenate([pis, pi_last[None]], axis=0)
 
     def body(pi_k, stage):
@@ -179,14 +182,14 @@ class _Measure(NamedTuple):
     grad_n: Array
 
 
-def _measure(qp: OCPQP, st: _Stacked, it: QPIterate, unroll: int, parallel: bool = False):
+def _measure(qp: OCPQP, st: _Stacked, it: QPIterate, unroll: int, lq=riccati):
     z = _stage_z(it)
     nx = qp.x0.shape[0]
     r_dyn = _mv(st.M, z) + qp.b - it.x[1:]
     r_c = _mv(st.G, z) + qp.d - it.s
     grad = _mv(st.H, z) + st.g
     grad_n = qp.Q[-1] @ it.x[-1] + qp.q[-1]
-    pi = _costates(qp, grad[:, :nx], it.lam, it.x[-1], unroll, parallel)
+    pi = _costates(qp, grad[:, :nx], it.lam, it.x[-1], unroll, lq)
     stat_u = grad[:, nx:] + _mtv(qp.B, pi) - _mtv(qp.D, it.lam)
     return it._replace(pi=pi), _Measure(r_dyn, r_c, grad, grad_n), jnp.max(jnp.abs(stat_u))
 
@@ -299,7 +302,6 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
     tau = options.fraction_to_boundary
     unroll = options.unroll
     lq = RICCATI_BACKENDS[options.riccati]
-    parallel = options.riccati == "parallel"
     primal_scale, dual_scale = _scales(qp)
     nc_total = qp.d.size
     mu_scale = jnp.maximum(primal_scale, dual_scale)
@@ -313,7 +315,7 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
     init = jax.tree.map(lambda a: jnp.where(data_ok, a, jnp.zeros_like(a)), init)
 
     def measure(it: QPIterate):
-        it, res, stationarity = _measure(qp, st, it, unroll, parallel)
+        it, res, stationarity = _measure(qp, st, it, unroll, lq)
         primal = jnp.max(jnp.abs(res.r_dyn))
         if nc_total:
             primal = jnp.maximum(primal, jnp.max(jnp.abs(res.r_c)))

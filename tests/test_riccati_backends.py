@@ -1,9 +1,10 @@
-"""qp.riccati_parallel (associative-scan Riccati) against the sequential sweeps and references.
+"""The LQ backends of the IPM (qp.riccati_parallel: associative scans; qp.riccati_pallas: fused
+kernels, interpreted on CPUs) against the sequential sweeps and references.
 
-The parallel backend must be the same method: every sweep equal to ``qp.riccati`` to round-off
-(float64, random QPs of several sizes incl. the locomotion size), the IPM on it equal to the
-dense reference with the same iteration count (float32 RTI on the HyQ problem: the parametrized
-tests/test_rti.py::test_float32_rti_stays_close_to_float64)."""
+Every backend must be the same method: every sweep equal to ``qp.riccati`` to round-off
+(float64, random QPs of several sizes incl. the locomotion size and sizes that are no power of
+two), the IPM on it equal to the dense reference with the same iteration count (float32 RTI on the
+HyQ problem: the parametrized tests/test_rti.py::test_float32_rti_stays_close_to_float64)."""
 
 from __future__ import annotations
 
@@ -15,11 +16,13 @@ import numpy as np
 import pytest
 
 from nmpc_jax.qp import IPMOptions, riccati, solve_qp
+from nmpc_jax.qp import riccati_pallas as rl
 from nmpc_jax.qp import riccati_parallel as rp
 from nmpc_jax.types import Status
 from references import casadi_qp as cq
 
-SIZES = [(1, 2, 1, 2), (7, 4, 2, 4), (50, 12, 12, 24)]
+BACKENDS = {"parallel": rp, "pallas": rl}
+SIZES = [(1, 2, 1, 2), (7, 4, 2, 4), (5, 17, 3, 2), (50, 12, 12, 24)]
 IDS = ["N%d-nx%d-nu%d-nc%d" % s for s in SIZES]
 
 
@@ -36,11 +39,13 @@ def _lq(size, seed):
     return qp, H, h, riccati.stage_dynamics(qp.A, qp.B)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("size", SIZES, ids=IDS)
-def test_sweeps_equal_sequential(size):
+def test_sweeps_equal_sequential(size, backend):
+    lq = BACKENDS[backend]
     qp, H, h, M = _lq(size, 5)
     f_s, v_s = riccati.factorize(H, h, qp.Q[-1], qp.q[-1], M, qp.b)
-    f_p, v_p = rp.factorize(H, h, qp.Q[-1], qp.q[-1], M, qp.b)
+    f_p, v_p = jax.jit(lq.factorize)(H, h, qp.Q[-1], qp.q[-1], M, qp.b)
     for name in ("P", "L_inv", "K"):
         assert _rel(getattr(f_p, name), getattr(f_s, name)) <= 1e-12, name
     assert _rel(v_p.p, v_s.p) <= 1e-12 and _rel(v_p.k, v_s.k) <= 1e-12
@@ -48,11 +53,24 @@ def test_sweeps_equal_sequential(size):
     rng = np.random.default_rng(1)
     h2, q2, b2 = (jnp.asarray(rng.standard_normal(a.shape)) for a in (h, qp.q[-1], qp.b))
     w_s = riccati.solve_vector(f_s, h2, q2, M, b2)
-    w_p = rp.solve_vector(f_p, h2, q2, M, b2)
+    w_p = jax.jit(lq.solve_vector)(f_p, h2, q2, M, b2)
     assert _rel(w_p.p, w_s.p) <= 1e-12 and _rel(w_p.k, w_s.k) <= 1e-12
     xs_s, us_s = riccati.forward(f_s, w_s, M, b2, qp.x0)
-    xs_p, us_p = rp.forward(f_p, w_p, M, b2, qp.x0)
+    xs_p, us_p = jax.jit(lq.forward)(f_p, w_p, M, b2, qp.x0)
     assert _rel(xs_p, xs_s) <= 1e-12 and _rel(us_p, us_s) <= 1e-12
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_affine_backward_equals_loop(backend):
+    rng = np.random.default_rng(3)
+    Phi = jnp.asarray(rng.standard_normal((9, 5, 5)) * 0.5)
+    phi = jnp.asarray(rng.standard_normal((9, 5)))
+    v_end = jnp.asarray(rng.standard_normal(5))
+    bwd, v = [None] * 9, np.asarray(v_end)
+    for k in reversed(range(9)):
+        v = np.asarray(Phi[k]) @ v + np.asarray(phi[k])
+        bwd[k] = v
+    assert _rel(BACKENDS[backend].affine_backward(Phi, phi, v_end), np.stack(bwd)) <= 1e-13
 
 
 def test_affine_scans_equal_loops():
@@ -72,16 +90,17 @@ def test_affine_scans_equal_loops():
     assert _rel(rp.affine_backward(Phi, phi, v0), np.stack(bwd)) <= 1e-13
 
 
-PARALLEL = IPMOptions(max_iterations=100, riccati="parallel")
 SEQUENTIAL = IPMOptions(max_iterations=100)
 _solve = jax.jit(solve_qp, static_argnames=("options",))
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("size", [(7, 4, 2, 4), (8, 12, 12, 24)], ids=["N7", "N8-locomotion"])
-def test_ipm_on_parallel_backend_matches_dense_reference(size):
+def test_ipm_on_backend_matches_dense_reference(size, backend):
     qp, *_ = _lq(size, 11)
     xs, us = cq.solve_qp_dense(qp)[:2]
-    par, seq = _solve(qp, options=PARALLEL), _solve(qp, options=SEQUENTIAL)
+    par = _solve(qp, options=IPMOptions(max_iterations=100, riccati=backend))
+    seq = _solve(qp, options=SEQUENTIAL)
     assert int(par.status) == Status.SUCCESS
     assert int(par.stats.iterations) == int(seq.stats.iterations)
     assert _rel(par.iterate.x, xs) <= 1e-7 and _rel(par.iterate.u, us) <= 1e-7
@@ -94,7 +113,8 @@ def test_unknown_backend_is_a_value_error():
         IPMOptions(riccati="banded")
 
 
-def test_implicit_derivatives_on_parallel_backend_equal_sequential():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_implicit_derivatives_on_backend_equal_sequential(backend):
     """The IFT tangent (qp.implicit) solves its KKT systems with the backend of the options."""
     qp, *_ = _lq((7, 4, 2, 4), 11)
     rng = np.random.default_rng(4)
@@ -104,7 +124,35 @@ def test_implicit_derivatives_on_parallel_backend_equal_sequential():
         return jax.jit(lambda q, d: jax.jvp(lambda q: solve_qp(q, options=options).iterate,
                                             (q,), (d,))[1])(qp, dqp)
 
-    par, seq = jvp(PARALLEL), jvp(SEQUENTIAL)
+    par, seq = jvp(IPMOptions(max_iterations=100, riccati=backend)), jvp(SEQUENTIAL)
     for name in ("x", "u", "pi", "lam"):
         assert _rel(getattr(par, name), getattr(seq, name)) <= 1e-8, name
     assert _rel(seq.u, np.zeros_like(seq.u)) > 1e-6  # a nonzero tangent was compared
+
+
+def test_pallas_padding_sizes():
+    assert [rl._padded(n) for n in (1, 12, 16, 17, 33)] == [16, 16, 16, 32, 64]
+
+
+def test_pallas_batch_keeps_each_problem_and_flags_an_indefinite_one():
+    """vmap gives the kernels a grid axis, one program per problem: each problem's factors equal
+    its own unbatched sweep, and a problem whose reduced input Hessian is indefinite gets NaN
+    factors (the IPM's failure flag) without changing the others."""
+    probs = [_lq((6, 5, 3, 4), seed) for seed in (21, 22, 23)]
+    H = jnp.stack([p[1] for p in probs])
+    H = H.at[1, 2, 6, 6].set(-50.0)  # stage 2 of problem 1: R_00 very negative
+    h = jnp.stack([p[2] for p in probs])
+    M = jnp.stack([p[3] for p in probs])
+    Q_N = jnp.stack([p[0].Q[-1] for p in probs])
+    q_N = jnp.stack([p[0].q[-1] for p in probs])
+    b = jnp.stack([p[0].b for p in probs])
+    batched, _ = jax.vmap(rl.factorize)(H, h, Q_N, q_N, M, b)
+    for i in range(3):
+        seq, _ = riccati.factorize(H[i], h[i], Q_N[i], q_N[i], M[i], b[i])
+        if i == 1:
+            assert not np.all(np.isfinite(np.asarray(seq.L_inv)))
+            assert not np.all(np.isfinite(np.asarray(batched.L_inv[i])))
+            continue
+        assert np.all(np.isfinite(np.asarray(batched.L_inv[i])))
+        for name in ("P", "L_inv", "K"):
+            assert _rel(getattr(batched, name)[i], getattr(seq, name)) <= 1e-12, name

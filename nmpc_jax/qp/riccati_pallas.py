@@ -1,0 +1,297 @@
+"""The Riccati sweeps of ``qp.riccati`` as fused GPU kernels (Pallas, Triton backend).
+
+Same problem and outputs as ``qp.riccati``; each sweep (factorisation, vector pass, forward
+pass, and the costates' affine recursion) is one kernel that walks the N stages sequentially
+with the stage matrices in registers.  An XLA program spends several kernels per stage on the
+same sweep (or several per level of ``riccati_parallel``'s associative scans): for one robot on
+a GPU those launches, not arithmetic, are the time.  Under ``vmap`` the kernel gets a grid axis,
+one program per problem.
+
+Triton tensors have power-of-two sizes (and ``tl.dot`` at least 16): the wrappers pad x and u
+each to ``_padded(n)``; the padded rows of P, K and the states are zero and the padded block of
+Z_uu is the identity (so the Cholesky factor stays regular).  The factors keep their padded
+copies (``PaddedFactor``, ``PaddedVector``) for the later sweeps of the same IPM iteration; their
+``P`` / ``L_inv`` / ``K`` / ``p`` / ``k`` are the unpadded views of ``qp.riccati``'s types.
+
+Off a GPU the kernels run in Pallas' interpret mode (the same kernel body as XLA operations):
+slow, but the same arithmetic, which is what the tests on CPUs check against ``qp.riccati``.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+
+from nmpc_jax.types import Array
+
+# Warps per program: one robot's 16 x 16 blocks fill one warp (8 entries a thread); on an H200
+# 2 and 4 warps were 1.1-1.6x slower, for one robot and for 65,536.
+NUM_WARPS = 1
+
+
+class PaddedFactor(NamedTuple):
+    """``riccati.RiccatiFactor``'s fields (unpadded views) and the padded arrays behind them."""
+
+    P: Array
+    L_inv: Array
+    K: Array
+    P_pad: Array
+    L_inv_pad: Array
+    K_pad: Array
+
+
+class PaddedVector(NamedTuple):
+    """``riccati.RiccatiVector``'s fields (unpadded views) and the padded arrays behind them."""
+
+    p: Array
+    k: Array
+    p_pad: Array
+    k_pad: Array
+
+
+def _padded(n: int) -> int:
+    """The kernels' size for a dimension of n: a power of two, at least 16."""
+    return max(16, 1 << (n - 1).bit_length())
+
+
+def _pad_axis(a: Array, axis: int, size: int) -> Array:
+    widths = [(0, 0)] * a.ndim
+    widths[axis] = (0, size - a.shape[axis])
+    return jnp.pad(a, widths)
+
+
+def _pad_z(a: Array, axis: int, nx: int, nx_p: int, nu_p: int) -> Array:
+    """z = (x, u) along ``axis`` padded to (x, 0, u, 0) of sizes (nx_p, nu_p)."""
+    axis = axis % a.ndim
+    x, u = jnp.split(a, [nx], axis=axis)
+    return jnp.concatenate([_pad_axis(x, axis, nx_p), _pad_axis(u, axis, nu_p)], axis=axis)
+
+
+def _on_gpu() -> bool:
+    return jax.default_backend() == "gpu"
+
+
+def _call(kernel, out_shapes, *args, **static):
+    """``pallas_call`` of ``kernel`` (with the static keyword arguments) on the GPU's Triton
+    backend, or interpreted elsewhere."""
+    body = functools.partial(kernel, **static)
+    if _on_gpu():
+        from jax.experimental.pallas import triton as pl_triton
+
+        return pl.pallas_call(body, out_shape=out_shapes,
+                              compiler_params=pl_triton.CompilerParams(num_warps=NUM_WARPS))(*args)
+    return pl.pallas_call(body, out_shape=out_shapes, interpret=True)(*args)
+
+
+# ----------------------------------------------------------------------------------------------
+# Small dense algebra on register tensors (no indexing into a tensor: Triton has none)
+# ----------------------------------------------------------------------------------------------
+
+
+def _mm(a: Array, b: Array) -> Array:
+    # Full float32 products (XLA's GPU default for float32 is TF32).
+    return jnp.dot(a, b, precision=jax.lax.Precision.HIGHEST, preferred_element_type=a.dtype)
+
+
+def _mv(m: Array, v: Array) -> Array:
+    return jnp.sum(m * v[None, :], axis=1)
+
+
+def _mtv(m: Array, v: Array) -> Array:
+    return jnp.sum(m * v[:, None], axis=0)
+
+
+def _cholesky_inverse(Z: Array, n_real: int) -> Array:
+    """L^{-1} with sym(Z) + I_pad = L L^T (the identity on the padded rows n_real...).
+
+    Forward elimination on [Z | I], unrolled over the (static) size, gives [D L_1^T | L_1^{-1}]
+    with Z = L_1 D L_1^T (L_1 unit lower triangular), so L^{-1} = D^{-1/2} L_1^{-1}.  Each step
+    takes row and column j out of the register tensors by masked sums.  A non-positive pivot
+    gives NaN, as ``jnp.linalg.cholesky`` does.  (Measured on an H200 against a column Cholesky
+    followed by forward substitution: 558 vs 688 us per factorisation at N = 50, and 38 vs 42 ms
+    for 65,536 of them; 3xTF32 products and prefetching the next stage's blocks were slower.)"""
+    n = Z.shape[0]
+    row = jax.lax.broadcasted_iota(jnp.int32, (n, n), 0)
+    col = jax.lax.broadcasted_iota(jnp.int32, (n, n), 1)
+    idx = jax.lax.broadcasted_iota(jnp.int32, (n,), 0)
+    zero = jnp.zeros((), Z.dtype)
+    eye = jnp.where(row == col, 1.0, zero).astype(Z.dtype)
+    A = 0.5 * (Z + Z.T) + jnp.where(row >= n_real, eye, zero)
+    X = eye
+    d = jnp.zeros((n,), Z.dtype)
+    for j in range(n):
+        a_row = jnp.sum(jnp.where(row == j, A, zero), axis=0)
+        x_row = jnp.sum(jnp.where(row == j, X, zero), axis=0)
+        a_col = jnp.sum(jnp.where(col == j, A, zero), axis=1)
+        pivot = jnp.sum(jnp.where(idx == j, a_row, zero))
+        f = jnp.where(idx > j, a_col, zero) / pivot
+        A = A - f[:, None] * a_row[None, :]
+        X = X - f[:, None] * x_row[None, :]
+        d = jnp.where(idx == j, pivot, d)
+    return X / jnp.sqrt(d)[:, None]
+
+
+# ----------------------------------------------------------------------------------------------
+# Kernels (one problem each; refs padded)
+# ----------------------------------------------------------------------------------------------
+
+
+def _factorize_kernel(H_ref, h_ref, QN_ref, qN_ref, M_ref, b_ref,
+                      P_ref, Li_ref, K_ref, p_ref, k_ref, *, N, nx_p, nu):
+    P_N, p_N = QN_ref[...], qN_ref[...]
+    P_ref[N] = P_N
+    p_ref[N] = p_N
+
+    def body(i, carry):
+        P, p = carry
+        s = N - 1 - i
+        Q, S, R = H_ref[s, :nx_p, :nx_p], H_ref[s, nx_p:, :nx_p], H_ref[s, nx_p:, nx_p:]
+        q, r = h_ref[s, :nx_p], h_ref[s, nx_p:]
+        A, B, b = M_ref[s, :, :nx_p], M_ref[s, :, nx_p:], b_ref[s]
+        PA, PB = _mm(P, A), _mm(P, B)
+        Z_xx = Q + _mm(A.T, PA)
+        Z_ux = S + _mm(B.T, PA)
+        Z_uu = R + _mm(B.T, PB)
+        Pb = _mv(P, b) + p
+        z_x, z_u = q + _mtv(A, Pb), r + _mtv(B, Pb)
+        L_inv = _cholesky_inverse(Z_uu, nu)
+        Y, y = _mm(L_inv, Z_ux), _mv(L_inv, z_u)
+        # [P p] = [Z_xx z_x] - Y^T [Y y] (a Schur complement in Gram form, as qp.riccati).
+        P_new = Z_xx - _mm(Y.T, Y)
+        P_new = 0.5 * (P_new + P_new.T)
+        p_new = z_x - _mtv(Y, y)
+        P_ref[s] = P_new
+        p_ref[s] = p_new
+        Li_ref[s] = L_inv
+        K_ref[s] = -_mm(L_inv.T, Y)
+        k_ref[s] = -_mtv(L_inv, y)
+        return P_new, p_new
+
+    jax.lax.fori_loop(0, N, body, (P_N, p_N))
+
+
+def _solve_vector_kernel(P_ref, Li_ref, K_ref, h_ref, qN_ref, M_ref, b_ref, p_ref, k_ref, *,
+                         N, nx_p):
+    p_N = qN_ref[...]
+    p_ref[N] = p_N
+
+    def body(i, p):
+        s = N - 1 - i
+        A, B = M_ref[s, :, :nx_p], M_ref[s, :, nx_p:]
+        Pb = _mv(P_ref[s + 1], b_ref[s]) + p
+        z_x, z_u = h_ref[s, :nx_p] + _mtv(A, Pb), h_ref[s, nx_p:] + _mtv(B, Pb)
+        p_new = z_x + _mtv(K_ref[s], z_u)
+        L_inv = Li_ref[s]
+        p_ref[s] = p_new
+        k_ref[s] = -_mtv(L_inv, _mv(L_inv, z_u))
+        return p_new
+
+    jax.lax.fori_loop(0, N, body, p_N)
+
+
+def _forward_kernel(K_ref, k_ref, M_ref, b_ref, x0_ref, xs_ref, us_ref, *, N, nx_p):
+    x0 = x0_ref[...]
+    xs_ref[0] = x0
+
+    def body(s, x):
+        u = _mv(K_ref[s], x) + k_ref[s]
+        x_next = _mv(M_ref[s, :, :nx_p], x) + _mv(M_ref[s, :, nx_p:], u) + b_ref[s]
+        us_ref[s] = u
+        xs_ref[s + 1] = x_next
+        return x_next
+
+    jax.lax.fori_loop(0, N, body, x0)
+
+
+def _affine_backward_kernel(Phi_ref, phi_ref, v_ref, out_ref, *, N):
+    def body(i, v):
+        s = N - 1 - i
+        v_new = _mv(Phi_ref[s], v) + phi_ref[s]
+        out_ref[s] = v_new
+        return v_new
+
+    jax.lax.fori_loop(0, N, body, v_ref[...])
+
+
+# ----------------------------------------------------------------------------------------------
+# The sweeps (signatures of qp.riccati)
+# ----------------------------------------------------------------------------------------------
+
+
+def _sizes(M: Array) -> tuple[int, int, int, int]:
+    nx, nu = M.shape[-2], M.shape[-1] - M.shape[-2]
+    return nx, nu, _padded(nx), _padded(nu)
+
+
+def _pad_dynamics(M: Array, b: Array, nx: int, nx_p: int, nu_p: int):
+    return _pad_axis(_pad_z(M, -1, nx, nx_p, nu_p), -2, nx_p), _pad_axis(b, -1, nx_p)
+
+
+def factorize(
+    H: Array, h: Array, Q_N: Array, q_N: Array, M: Array, b: Array, unroll: int = 1
+) -> tuple[PaddedFactor, PaddedVector]:
+    """``riccati.factorize`` as one kernel (``unroll`` is accepted and unused)."""
+    del unroll
+    N = H.shape[0]
+    nx, nu, nx_p, nu_p = _sizes(M)
+    dt = H.dtype
+    H_p = _pad_z(_pad_z(H, -1, nx, nx_p, nu_p), -2, nx, nx_p, nu_p)
+    h_p = _pad_z(h, -1, nx, nx_p, nu_p)
+    QN_p = _pad_axis(_pad_axis(Q_N, -1, nx_p), -2, nx_p)
+    qN_p = _pad_axis(q_N, -1, nx_p)
+    M_p, b_p = _pad_dynamics(M, b, nx, nx_p, nu_p)
+    shapes = (
+        jax.ShapeDtypeStruct((N + 1, nx_p, nx_p), dt), jax.ShapeDtypeStruct((N, nu_p, nu_p), dt),
+        jax.ShapeDtypeStruct((N, nu_p, nx_p), dt), jax.ShapeDtypeStruct((N + 1, nx_p), dt),
+        jax.ShapeDtypeStruct((N, nu_p), dt),
+    )
+    P, L_inv, K, p, k = _call(_factorize_kernel, shapes, H_p, h_p, QN_p, qN_p, M_p, b_p,
+                              N=N, nx_p=nx_p, nu=nu)
+    factor = PaddedFactor(P[:, :nx, :nx], L_inv[:, :nu, :nu], K[:, :nu, :nx], P, L_inv, K)
+    return factor, PaddedVector(p[:, :nx], k[:, :nu], p, k)
+
+
+def solve_vector(
+    factor: PaddedFactor, h: Array, q_N: Array, M: Array, b: Array, unroll: int = 1
+) -> PaddedVector:
+    """``riccati.solve_vector`` as one kernel."""
+    del unroll
+    N = h.shape[0]
+    nx, nu, nx_p, nu_p = _sizes(M)
+    dt = h.dtype
+    M_p, b_p = _pad_dynamics(M, b, nx, nx_p, nu_p)
+    shapes = (jax.ShapeDtypeStruct((N + 1, nx_p), dt), jax.ShapeDtypeStruct((N, nu_p), dt))
+    p, k = _call(_solve_vector_kernel, shapes, factor.P_pad, factor.L_inv_pad, factor.K_pad,
+                 _pad_z(h, -1, nx, nx_p, nu_p), _pad_axis(q_N, -1, nx_p), M_p, b_p,
+                 N=N, nx_p=nx_p)
+    return PaddedVector(p[:, :nx], k[:, :nu], p, k)
+
+
+def forward(
+    factor: PaddedFactor, vector: PaddedVector, M: Array, b: Array, x0: Array, unroll: int = 1
+) -> tuple[Array, Array]:
+    """``riccati.forward`` as one kernel: states (N + 1, nx) and inputs (N, nu)."""
+    del unroll
+    N = b.shape[0]
+    nx, nu, nx_p, nu_p = _sizes(M)
+    dt = b.dtype
+    M_p, b_p = _pad_dynamics(M, b, nx, nx_p, nu_p)
+    shapes = (jax.ShapeDtypeStruct((N + 1, nx_p), dt), jax.ShapeDtypeStruct((N, nu_p), dt))
+    xs, us = _call(_forward_kernel, shapes, factor.K_pad, vector.k_pad, M_p, b_p,
+                   _pad_axis(x0, -1, nx_p), N=N, nx_p=nx_p)
+    return xs[:, :nx], us[:, :nu]
+
+
+def affine_backward(Phi: Array, phi: Array, v_end: Array) -> Array:
+    """v_k = Phi_k v_{k+1} + phi_k for k = N-1 ... 0 from v_N = v_end: v_0 ... v_{N-1}  (N, n),
+    as one kernel (``riccati_parallel.affine_backward``'s signature)."""
+    N, n = phi.shape
+    n_p = _padded(n)
+    Phi_p = _pad_axis(_pad_axis(Phi, -1, n_p), -2, n_p)
+    out = _call(_affine_backward_kernel, jax.ShapeDtypeStruct((N, n_p), phi.dtype), Phi_p,
+                _pad_axis(phi, -1, n_p), _pad_axis(v_end, -1, n_p), N=N)
+    return out[:, :n]
