@@ -108,31 +108,54 @@ def _mtv(m: Array, v: Array) -> Array:
 def _cholesky_inverse(Z: Array, n_real: int) -> Array:
     """L^{-1} with sym(Z) + I_pad = L L^T (the identity on the padded rows n_real...).
 
-    Forward elimination on [Z | I], unrolled over the (static) size, gives [D L_1^T | L_1^{-1}]
-    with Z = L_1 D L_1^T (L_1 unit lower triangular), so L^{-1} = D^{-1/2} L_1^{-1}.  Each step
-    takes row and column j out of the register tensors by masked sums.  A non-positive pivot
-    gives NaN, as ``jnp.linalg.cholesky`` does.  (Measured on an H200 against a column Cholesky
-    followed by forward substitution: 558 vs 688 us per factorisation at N = 50, and 38 vs 42 ms
-    for 65,536 of them; 3xTF32 products and prefetching the next stage's blocks were slower.)"""
+    Forward elimination on [Z | I] gives [D L_1^T | L_1^{-1}] with Z = L_1 D L_1^T (L_1 unit
+    lower triangular), so L^{-1} = D^{-1/2} L_1^{-1}.  It is unrolled over the (static) size,
+    two pivots per step: a step takes rows and columns j, j + 1 and the pivot block out of the
+    register tensors by masked sums, all independent of each other (so they overlap), applies
+    pivot j to row and column j + 1 as vectors, then eliminates both below.  The arithmetic is
+    that of single pivots; the dependent chain of reductions, which a single-robot kernel waits
+    on, is half as long.  A matrix that is not positive definite gets a non-positive pivot and
+    NaN rows, as ``jnp.linalg.cholesky`` gives NaN."""
     n = Z.shape[0]
     row = jax.lax.broadcasted_iota(jnp.int32, (n, n), 0)
     col = jax.lax.broadcasted_iota(jnp.int32, (n, n), 1)
     idx = jax.lax.broadcasted_iota(jnp.int32, (n,), 0)
     zero = jnp.zeros((), Z.dtype)
+    # The padded rows are the identity, decoupled: no elimination step, and their rows of
+    # L^{-1} are e_i.
     eye = jnp.where(row == col, 1.0, zero).astype(Z.dtype)
-    A = 0.5 * (Z + Z.T) + jnp.where(row >= n_real, eye, zero)
+    A = 0.5 * (Z + Z.T)
     X = eye
-    d = jnp.zeros((n,), Z.dtype)
-    for j in range(n):
-        a_row = jnp.sum(jnp.where(row == j, A, zero), axis=0)
-        x_row = jnp.sum(jnp.where(row == j, X, zero), axis=0)
-        a_col = jnp.sum(jnp.where(col == j, A, zero), axis=1)
-        pivot = jnp.sum(jnp.where(idx == j, a_row, zero))
-        f = jnp.where(idx > j, a_col, zero) / pivot
-        A = A - f[:, None] * a_row[None, :]
-        X = X - f[:, None] * x_row[None, :]
-        d = jnp.where(idx == j, pivot, d)
-    return X / jnp.sqrt(d)[:, None]
+    L_inv = jnp.where(row >= n_real, eye, zero)
+
+    def take_row(T, j):
+        return jnp.sum(jnp.where(row == j, T, zero), axis=0)
+
+    def entry(j, k):
+        return jnp.sum(jnp.where((row == j) & (col == k), A, zero))
+
+    for j in range(0, n_real, 2):
+        if j + 1 == n_real:  # a last single pivot
+            L_inv = jnp.where(row == j, take_row(X, j)[None, :] / jnp.sqrt(entry(j, j)), L_inv)
+            break
+        # Rows and columns j, j + 1 and the pivot block, all read from the same A and X.
+        a_j, a_k = take_row(A, j), take_row(A, j + 1)
+        x_j, x_k = take_row(X, j), take_row(X, j + 1)
+        c_j = jnp.sum(jnp.where(col == j, A, zero), axis=1)
+        c_k = jnp.sum(jnp.where(col == j + 1, A, zero), axis=1)
+        d_j, d_kj, d_k = entry(j, j), entry(j + 1, j), entry(j + 1, j + 1)
+        # Step j's effect on row / column j + 1 (the single-pivot elimination, reordered).
+        m = d_kj / d_j
+        a_k, x_k, c_k = a_k - m * a_j, x_k - m * x_j, c_k - m * c_j
+        d_k = d_k - m * d_kj
+        below = idx > j + 1
+        f_j = jnp.where(below, c_j, zero) / d_j
+        f_k = jnp.where(below, c_k, zero) / d_k
+        A = A - f_j[:, None] * a_j[None, :] - f_k[:, None] * a_k[None, :]
+        X = X - f_j[:, None] * x_j[None, :] - f_k[:, None] * x_k[None, :]
+        L_inv = jnp.where(row == j, (x_j / jnp.sqrt(d_j))[None, :],
+                          jnp.where(row == j + 1, (x_k / jnp.sqrt(d_k))[None, :], L_inv))
+    return L_inv
 
 
 # ----------------------------------------------------------------------------------------------
