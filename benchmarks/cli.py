@@ -24,9 +24,10 @@ def _solver_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--qp-max-iterations", type=int, default=None)
     g.add_argument("--qp-tolerance", type=float, default=None)
     g.add_argument("--unroll", type=int, default=None)
-    g.add_argument("--riccati", choices=("sequential", "parallel", "pallas"), default=None,
-                   help="LQ sweeps of the IPM: sequential scans, associative (parallel-in-time) "
-                        "scans, or one fused GPU kernel per sweep (pallas)")
+    g.add_argument("--riccati", choices=("auto", "sequential", "parallel", "pallas"), default=None,
+                   help="LQ sweeps of the IPM: auto (pallas on a GPU, sequential elsewhere), "
+                        "sequential scans, associative (parallel-in-time) scans, or one fused "
+                        "GPU kernel per sweep (pallas)")
     g.add_argument("--kernel", choices=("auto", "xla", "native"), default=None,
                    help="IPM implementation: auto (native C++ kernel on a CPU, XLA on a GPU), "
                         "xla (XLA operations everywhere) or native (CPU only)")

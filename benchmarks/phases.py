@@ -50,7 +50,7 @@ def run(N: int, dtype: str, repeats: int, warm_ticks: int = 10, solver=None,
     import jax.numpy as jnp
 
     from benchmarks import common
-    from nmpc_jax.qp import ipm
+    from nmpc_jax.qp import implicit, ipm
 
     solver = common.SolverConfig() if solver is None else solver
     loop = common.ClosedLoop(N, dtype, solver.options())
@@ -71,7 +71,7 @@ def run(N: int, dtype: str, repeats: int, warm_ticks: int = 10, solver=None,
 
     # The LQ sweeps of the solver's backend (``--riccati``): sequential or associative scans, or
     # fused kernels.
-    lq = ipm.RICCATI_BACKENDS[solver.riccati]
+    lq = ipm.RICCATI_BACKENDS[implicit.resolve_backend(solver.riccati)]
     h_tilde = jax.jit(barrier_hessian)(st, qp, it.lam, it.s)
     factorize = jax.jit(lq.factorize)
     factor, vector = factorize(h_tilde, st.g, qp.Q[-1], qp.q[-1], st.M, qp.b)
@@ -162,8 +162,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--kernel", choices=("auto", "xla", "native"), default="auto",
                         help="IPMOptions.kernel (xla: XLA's IPM, whose kernels the profile lists; "
                              "auto / native on a CPU: the native IPM, one ffi_call per step)")
-    parser.add_argument("--riccati", choices=("sequential", "parallel", "pallas"),
-                        default="sequential",
+    parser.add_argument("--riccati", choices=("auto", "sequential", "parallel", "pallas"),
+                        default="auto",
                         help="IPMOptions.riccati: sequential scans, associative scans or fused "
                              "kernels")
     args = parser.parse_args(argv)

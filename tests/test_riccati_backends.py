@@ -156,3 +156,16 @@ def test_pallas_batch_keeps_each_problem_and_flags_an_indefinite_one():
         assert np.all(np.isfinite(np.asarray(batched.L_inv[i])))
         for name in ("P", "L_inv", "K"):
             assert _rel(getattr(batched, name)[i], getattr(seq, name)) <= 1e-12, name
+
+
+def test_auto_backend_is_pallas_on_gpus_and_sequential_elsewhere(monkeypatch):
+    from nmpc_jax.qp import implicit
+
+    assert IPMOptions().riccati == "auto"
+    assert implicit.resolve_backend("auto") == ("pallas" if jax.default_backend() == "gpu"
+                                                else "sequential")
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert implicit.resolve_backend("auto") == "pallas"
+    monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
+    assert implicit.resolve_backend("auto") == "sequential"
+    assert implicit.resolve_backend("parallel") == "parallel"

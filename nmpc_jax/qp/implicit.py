@@ -128,6 +128,14 @@ def _kkt_matvec(p: _KKTPoint, y):
 LQ_BACKENDS = {"sequential": riccati, "parallel": riccati_parallel, "pallas": riccati_pallas}
 
 
+def resolve_backend(name: str) -> str:
+    """IPMOptions.riccati with "auto" resolved where the program is traced: the fused kernels
+    where JAX's default backend is a GPU, the sequential sweeps elsewhere."""
+    if name == "auto":
+        return "pallas" if jax.default_backend() == "gpu" else "sequential"
+    return name
+
+
 def _condensed_solver(p: _KKTPoint, unroll: int, backend: str = "sequential"):
     """Solver of the condensed system [[H~, E^T], [E, 0]] (z, nu) = (r_x, r_u, r_e) with
     H~ = H + G^T Sigma G: one Riccati factorisation, then one vector and one forward sweep per
@@ -136,7 +144,7 @@ def _condensed_solver(p: _KKTPoint, unroll: int, backend: str = "sequential"):
     sigma = p.lam / p.s
     h_tilde = p.H + jnp.einsum("kci,kc,kcj->kij", p.G, sigma, p.G)
     zeros = jnp.zeros(h_tilde.shape[:2], h_tilde.dtype)
-    lq = LQ_BACKENDS[backend]
+    lq = LQ_BACKENDS[resolve_backend(backend)]
     factor, _ = lq.factorize(h_tilde, zeros, p.Q_n, zeros[0, :nx], p.M, zeros[:, :nx],
                                   unroll)
 

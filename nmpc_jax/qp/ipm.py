@@ -32,6 +32,7 @@ from nmpc_jax.types import Array, SolverStats, Status
 _RUNNING = -1
 # The LQ sweeps of each Newton system: same signatures (factorize, solve_vector, forward).
 RICCATI_BACKENDS = implicit.LQ_BACKENDS
+RICCATIS = ("auto", *RICCATI_BACKENDS)
 KERNELS = ("auto", "xla", "native")
 
 
@@ -50,13 +51,16 @@ class IPMOptions:
     infeasibility_threshold: multipliers (or slacks) beyond this times the problem scale are
                             taken as the certificate of primal (dual) infeasibility.
     unroll:                 unroll factor of the Riccati scans (speed vs compile time).
-    riccati:                "sequential" (``qp.riccati``: scans of depth N, least work; CPU and
-                            big batches) or "parallel" (``qp.riccati_parallel``: associative
-                            scans of depth ~2 log2 N at several times the work; one robot on a
-                            GPU, where a sequential scan step costs ~16 us of launch latency)
-                            or "pallas" (``qp.riccati_pallas``: each sweep one fused GPU kernel,
-                            sequential over the stages in registers; interpreted, slowly, off a
-                            GPU).  Same result to round-off.
+    riccati:                the LQ sweeps of each Newton system.  "auto" (default): "pallas"
+                            where JAX's default backend is a GPU, "sequential" elsewhere.
+                            "sequential" (``qp.riccati``: scans of depth N, least work; CPUs),
+                            "parallel" (``qp.riccati_parallel``: associative scans of depth
+                            ~2 log2 N at several times the work, for one robot on a GPU in XLA
+                            operations) or "pallas" (``qp.riccati_pallas``: each sweep one fused
+                            GPU kernel, sequential over the stages in registers, the fastest on
+                            a GPU for one robot and for batches; interpreted, slowly, off a GPU;
+                            its padded blocks take ~1.35x the sequential backend's memory).
+                            Same result to round-off.
     state_constraints:      False when the rows do not involve the states (C = 0, as in the RTI's
                             QP (21), whose constraints act on the forces only): the barrier term
                             G^T Sigma G of the Newton matrix is then formed on the input block
@@ -82,7 +86,7 @@ class IPMOptions:
     infeasibility_threshold: float = 1e10
     unroll: int = 1
     state_constraints: bool = True
-    riccati: str = "sequential"
+    riccati: str = "auto"
     kernel: str = "auto"
 
     def __post_init__(self):
@@ -94,12 +98,11 @@ class IPMOptions:
             raise ValueError("fraction_to_boundary must lie in (0, 1).")
         if self.unroll < 1:
             raise ValueError(f"unroll must be >= 1, got {self.unroll}.")
-        if self.riccati not in RICCATI_BACKENDS:
-            raise ValueError(f"riccati must be one of {sorted(RICCATI_BACKENDS)}, got "
-                             f"{self.riccati!r}.")
+        if self.riccati not in RICCATIS:
+            raise ValueError(f"riccati must be one of {RICCATIS}, got {self.riccati!r}.")
         if self.kernel not in KERNELS:
             raise ValueError(f"kernel must be one of {KERNELS}, got {self.kernel!r}.")
-        if self.kernel == "native" and self.riccati != "sequential":
+        if self.kernel == "native" and self.riccati not in ("sequential", "auto"):
             raise ValueError("kernel='native' runs the sequential Riccati recursion; it cannot be "
                              f"combined with riccati={self.riccati!r}.")
 
@@ -268,6 +271,7 @@ def _solve_qp(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) -> Q
     implicitly there, never unrolled)."""
     _validate_qp(qp, warm_start)
     kernel = options.kernel
+    options = dataclasses.replace(options, riccati=implicit.resolve_backend(options.riccati))
     if kernel == "auto":
         # The native kernel only where programs run on CPUs by default: a GPU process neither
         # builds it nor traces it.
