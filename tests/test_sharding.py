@@ -59,3 +59,39 @@ def test_sharded_rows_equal_single_device_rows(runs):
             np.testing.assert_array_equal(one[k], four[k], err_msg=k)
         else:
             np.testing.assert_allclose(four[k], one[k], rtol=1e-9, atol=1e-12, err_msg=k)
+
+
+_NO_GATHER_SCRIPT = """
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, "tests")
+from nmpc_jax.qp import IPMOptions, solve_qp
+from nmpc_jax.sweep import runner
+from references import casadi_qp as cq
+qp = cq.random_qp(np.random.default_rng(0), 5, 4, 2, 4, active=True)
+batch = jax.tree.map(lambda a: jnp.stack([a * (1 + 0.01 * i) for i in range(8)]), qp)
+solve = jax.vmap(lambda q, scale: scale * solve_qp(q, options=IPMOptions()).iterate.u,
+                 in_axes=(0, None))
+program = runner.sharded_program(solve, runner.trial_mesh(), 2, replicated=(1,))
+text = program.lower(batch, 2.0).compile().as_text()
+print(json.dumps({"devices": len(jax.devices()), "all_gathers": text.count("all-gather"),
+                  "native_calls": text.count("nmpc_ocp_ipm"),
+                  "sharded": np.asarray(program(batch, 2.0)).tolist(),
+                  "single": np.asarray(jax.jit(solve)(batch, 2.0)).tolist()}))
+"""
+
+
+def test_sharded_program_runs_custom_calls_per_device():
+    """runner.sharded_program on 4 virtual devices: the native IPM's ffi_call runs on each
+    device's shard (no all-gather of the batch, which jit's automatic partitioning inserts
+    around custom calls) and gives the single-device results."""
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={DEVICES}",
+               JAX_PLATFORMS="cpu", OPENBLAS_NUM_THREADS="1")
+    done = subprocess.run([sys.executable, "-c", _NO_GATHER_SCRIPT], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out["devices"] == DEVICES
+    assert out["native_calls"] >= 1 and out["all_gathers"] == 0
+    np.testing.assert_allclose(out["sharded"], out["single"], rtol=0, atol=1e-12)

@@ -197,7 +197,7 @@ def _factorize_kernel(H_ref, h_ref, QN_ref, qN_ref, M_ref, b_ref,
     jax.lax.fori_loop(0, N, body, (P_N, p_N))
 
 
-def _solve_vector_kernel(P_ref, Li_ref, K_ref, h_ref, qN_ref, M_ref, b_ref, p_ref, k_ref, *,
+def _solve_vector_kernel(M_ref, b_ref, P_ref, Li_ref, K_ref, h_ref, qN_ref, p_ref, k_ref, *,
                          N, nx_p):
     p_N = qN_ref[...]
     p_ref[N] = p_N
@@ -216,7 +216,7 @@ def _solve_vector_kernel(P_ref, Li_ref, K_ref, h_ref, qN_ref, M_ref, b_ref, p_re
     jax.lax.fori_loop(0, N, body, p_N)
 
 
-def _forward_kernel(K_ref, k_ref, M_ref, b_ref, x0_ref, xs_ref, us_ref, *, N, nx_p):
+def _forward_kernel(M_ref, b_ref, K_ref, k_ref, x0_ref, xs_ref, us_ref, *, N, nx_p):
     x0 = x0_ref[...]
     xs_ref[0] = x0
 
@@ -278,20 +278,28 @@ def factorize(
     return factor, PaddedVector(p[:, :nx], k[:, :nu], p, k)
 
 
+def _vector_sweep(kernel, M: Array, b: Array, padded_inputs):
+    """``kernel`` (M, b, *padded_inputs(nx, nx_p, nu_p)) with outputs (N + 1, nx) and (N, nu):
+    (first, second) unpadded, then padded."""
+    N = b.shape[0]
+    nx, nu, nx_p, nu_p = _sizes(M)
+    M_p, b_p = _pad_dynamics(M, b, nx, nx_p, nu_p)
+    shapes = (jax.ShapeDtypeStruct((N + 1, nx_p), b.dtype),
+              jax.ShapeDtypeStruct((N, nu_p), b.dtype))
+    first, second = _call(kernel, shapes, M_p, b_p, *padded_inputs(nx, nx_p, nu_p), N=N,
+                          nx_p=nx_p)
+    return first[:, :nx], second[:, :nu], first, second
+
+
 def solve_vector(
     factor: PaddedFactor, h: Array, q_N: Array, M: Array, b: Array, unroll: int = 1
 ) -> PaddedVector:
     """``riccati.solve_vector`` as one kernel."""
     del unroll
-    N = h.shape[0]
-    nx, nu, nx_p, nu_p = _sizes(M)
-    dt = h.dtype
-    M_p, b_p = _pad_dynamics(M, b, nx, nx_p, nu_p)
-    shapes = (jax.ShapeDtypeStruct((N + 1, nx_p), dt), jax.ShapeDtypeStruct((N, nu_p), dt))
-    p, k = _call(_solve_vector_kernel, shapes, factor.P_pad, factor.L_inv_pad, factor.K_pad,
-                 _pad_z(h, -1, nx, nx_p, nu_p), _pad_axis(q_N, -1, nx_p), M_p, b_p,
-                 N=N, nx_p=nx_p)
-    return PaddedVector(p[:, :nx], k[:, :nu], p, k)
+    return PaddedVector(*_vector_sweep(
+        _solve_vector_kernel, M, b, lambda nx, nx_p, nu_p: (
+            factor.P_pad, factor.L_inv_pad, factor.K_pad, _pad_z(h, -1, nx, nx_p, nu_p),
+            _pad_axis(q_N, -1, nx_p))))
 
 
 def forward(
@@ -299,14 +307,9 @@ def forward(
 ) -> tuple[Array, Array]:
     """``riccati.forward`` as one kernel: states (N + 1, nx) and inputs (N, nu)."""
     del unroll
-    N = b.shape[0]
-    nx, nu, nx_p, nu_p = _sizes(M)
-    dt = b.dtype
-    M_p, b_p = _pad_dynamics(M, b, nx, nx_p, nu_p)
-    shapes = (jax.ShapeDtypeStruct((N + 1, nx_p), dt), jax.ShapeDtypeStruct((N, nu_p), dt))
-    xs, us = _call(_forward_kernel, shapes, factor.K_pad, vector.k_pad, M_p, b_p,
-                   _pad_axis(x0, -1, nx_p), N=N, nx_p=nx_p)
-    return xs[:, :nx], us[:, :nu]
+    xs, us, _, _ = _vector_sweep(_forward_kernel, M, b, lambda nx, nx_p, nu_p: (
+        factor.K_pad, vector.k_pad, _pad_axis(x0, -1, nx_p)))
+    return xs, us
 
 
 def affine_backward(Phi: Array, phi: Array, v_end: Array) -> Array:

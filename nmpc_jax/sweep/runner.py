@@ -7,8 +7,8 @@ last trial; padded rows are dropped).  One chunk is one call of
     jit(vmap(trial -> trial_outcomes(rollout(trial, controller))))
 
 whose batch axis is sharded over ``Mesh(local devices, ('trials',))`` with
-``NamedSharding(mesh, PartitionSpec('trials'))`` (controller replicated), so ``chunk_size`` must
-be a multiple of the local device count.  Only per-trial scalars leave the devices.  Each trial's
+``NamedSharding(mesh, PartitionSpec('trials'))`` (controller replicated) and run per device by
+``shard_map``, so ``chunk_size`` must be a multiple of the local device count.  Only per-trial scalars leave the devices.  Each trial's
 computation is independent of the others in its chunk, so sharding changes no result.
 
 Several processes (hosts): each process ``p`` of ``P`` runs chunks c with c mod P = p on its own
@@ -192,11 +192,26 @@ def chunk_program(scene, sim_config: SimConfig, settle: float, objective: Object
         return trial_outcomes(log, trial, settle, c.generator.friction_coefficient[0],
                               objective, ground_height=ground)
 
-    mesh = trial_mesh(devices)
-    sharded = NamedSharding(mesh, PartitionSpec("trials"))
-    replicated = NamedSharding(mesh, PartitionSpec())
-    return jax.jit(jax.vmap(one, in_axes=(0, 0, None)),
-                   in_shardings=(sharded, sharded, replicated), out_shardings=sharded)
+    return sharded_program(jax.vmap(one, in_axes=(0, 0, None)), trial_mesh(devices), 3,
+                           replicated=(2,))
+
+
+def sharded_program(batched: Callable, mesh: Mesh, n_args: int, replicated: tuple = ()):
+    """jit of ``batched`` (a function of ``n_args`` batched arguments, leading axis the trials,
+    except those at the positions ``replicated``) with the trials sharded over ``mesh``, each
+    device running its shard as a program of its own (``shard_map``).
+
+    Under jit's automatic partitioning alone, custom calls (the native CPU IPM, the GPU's fused
+    Riccati kernels) are replicated: XLA gathers the whole batch onto every device and each
+    solves all of it (36 all-gathers around the native IPM of a 4-device CPU program; none this
+    way, ``tests/test_sharding.py``).  check_vma=False: the IPM's platform_dependent branches
+    differ in their varying axes."""
+    spec, whole = PartitionSpec("trials"), PartitionSpec()
+    specs = tuple(whole if i in replicated else spec for i in range(n_args))
+    per_device = jax.shard_map(batched, mesh=mesh, in_specs=specs, out_specs=spec,
+                               check_vma=False)
+    return jax.jit(per_device, in_shardings=tuple(NamedSharding(mesh, s) for s in specs),
+                   out_shardings=NamedSharding(mesh, spec))
 
 
 # Compiled chunk programs of this process, so repeated sweeps (tests, evaluations of several
@@ -471,5 +486,5 @@ def summarize(out_dir, config: SweepConfig, plot: bool = True) -> dict:
 
 
 __all__ = ["base_controller", "chunk_program", "columns", "make_trials", "push_force",
-           "read_rows", "run_sweep", "scene_key", "summarize", "trial_mesh",
+           "read_rows", "run_sweep", "scene_key", "sharded_program", "summarize", "trial_mesh",
            "trial_terrains"]
