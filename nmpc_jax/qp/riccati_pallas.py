@@ -5,7 +5,9 @@ pass, and the costates' affine recursion) is one kernel that walks the N stages 
 with the stage matrices in registers.  An XLA program spends several kernels per stage on the
 same sweep (or several per level of ``riccati_parallel``'s associative scans): for one robot on
 a GPU those launches, not arithmetic, are the time.  Under ``vmap`` the kernel gets a grid axis,
-one program per problem.
+one program per problem.  (One H100, N = 50, float32, the HyQ closed loop: RTI step 2.64 ms
+against 5.07 ms with ``riccati_parallel`` and 10.76 ms with the sequential XLA sweeps;
+57,957 against 41,626 batched steps per second at 16,384 robots; ``benchmarks/README.md``.)
 
 Triton tensors have power-of-two sizes (and ``tl.dot`` at least 16): the wrappers pad x and u
 each to ``_padded(n)``; the padded rows of P, K and the states are zero and the padded block of
