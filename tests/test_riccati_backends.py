@@ -20,15 +20,11 @@ from nmpc_jax.qp import riccati_pallas as rl
 from nmpc_jax.qp import riccati_parallel as rp
 from nmpc_jax.types import Status
 from references import casadi_qp as cq
+from test_qp import _rel
 
 BACKENDS = {"parallel": rp, "pallas": rl}
 SIZES = [(1, 2, 1, 2), (7, 4, 2, 4), (5, 17, 3, 2), (50, 12, 12, 24)]
 IDS = ["N%d-nx%d-nu%d-nc%d" % s for s in SIZES]
-
-
-def _rel(a, ref) -> float:
-    a, ref = np.asarray(a, np.float64), np.asarray(ref, np.float64)
-    return float(np.max(np.abs(a - ref)) / max(float(np.max(np.abs(ref))), 1.0))
 
 
 @functools.lru_cache(maxsize=None)
