@@ -124,7 +124,8 @@ def _kkt_matvec(p: _KKTPoint, y):
     return stat_x, stat[:, nx:], eq, p.lam * _mv(p.G, z) + p.s * lam
 
 
-# The LQ sweeps by IPMOptions.riccati: same signatures (factorize, solve_vector, forward).
+# The LQ sweeps by IPMOptions.riccati: same signatures (factorize, solve_vector, forward,
+# affine_backward).
 LQ_BACKENDS = {"sequential": riccati, "parallel": riccati_parallel, "pallas": riccati_pallas}
 
 

@@ -30,7 +30,8 @@ from nmpc_jax.qp.types import OCPQP, QPIterate, QPSolution
 from nmpc_jax.types import Array, SolverStats, Status
 
 _RUNNING = -1
-# The LQ sweeps of each Newton system: same signatures (factorize, solve_vector, forward).
+# The LQ sweeps of each Newton system: same signatures (factorize, solve_vector, forward,
+# affine_backward).
 RICCATI_BACKENDS = implicit.LQ_BACKENDS
 RICCATIS = ("auto", *RICCATI_BACKENDS)
 KERNELS = ("auto", "xla", "native")
@@ -161,17 +162,9 @@ def _costates(qp: OCPQP, grad_x: Array, lam: Array, x_n: Array, unroll: int,
     """
     g_x = grad_x - _mtv(qp.C, lam)
     pi_last = qp.Q[-1] @ x_n + qp.q[-1]
-    if lq is not riccati:
-        # The backend's affine recursion (an associative scan, or one kernel).
-        pis = lq.affine_backward(jnp.swapaxes(qp.A[1:], -1, -2), g_x[1:], pi_last)
-        return jnp.concatenate([pis, pi_last[None]], axis=0)
-
-    def body(pi_k, stage):
-        g_k, a_k = stage
-        pi_prev = g_k + a_k.T @ pi_k
-        return pi_prev, pi_prev
-
-    _, pis = jax.lax.scan(body, pi_last, (g_x[1:], qp.A[1:]), reverse=True, unroll=unroll)
+    # pi_{k-1} = A_k^T pi_k + g_k, by the backend's affine recursion (a scan, an associative
+    # scan or one kernel).
+    pis = lq.affine_backward(jnp.swapaxes(qp.A[1:], -1, -2), g_x[1:], pi_last, unroll)
     return jnp.concatenate([pis, pi_last[None]], axis=0)
 
 

@@ -130,6 +130,19 @@ def forward(
     return jnp.concatenate([x0[None], xs], axis=0), us
 
 
+def affine_backward(Phi: Array, phi: Array, v_end: Array, unroll: int = 1) -> Array:
+    """v_k = Phi_k v_{k+1} + phi_k for k = N-1 ... 0 from v_N = v_end: v_0 ... v_{N-1}  (N, n),
+    one reverse scan (the IPM's costates)."""
+
+    def body(v, stage):
+        Phi_k, phi_k = stage
+        v_prev = Phi_k @ v + phi_k
+        return v_prev, v_prev
+
+    _, vs = jax.lax.scan(body, v_end, (Phi, phi), reverse=True, unroll=unroll)
+    return vs
+
+
 def costates(factor: RiccatiFactor, vector: RiccatiVector, xs: Array) -> Array:
     """Dynamics multipliers of the LQ solution, pi_k = P_{k+1} x_{k+1} + p_{k+1}  (N, nx)."""
     return jnp.einsum("kij,kj->ki", factor.P[1:], xs[1:]) + vector.p[1:]

@@ -314,9 +314,9 @@ def forward(
     return xs, us
 
 
-def affine_backward(Phi: Array, phi: Array, v_end: Array) -> Array:
-    """v_k = Phi_k v_{k+1} + phi_k for k = N-1 ... 0 from v_N = v_end: v_0 ... v_{N-1}  (N, n),
-    as one kernel (``riccati_parallel.affine_backward``'s signature)."""
+def affine_backward(Phi: Array, phi: Array, v_end: Array, unroll: int = 1) -> Array:
+    """``riccati.affine_backward`` as one kernel."""
+    del unroll
     N, n = phi.shape
     n_p = _padded(n)
     Phi_p = _pad_axis(_pad_axis(Phi, -1, n_p), -2, n_p)

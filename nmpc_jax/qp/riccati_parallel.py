@@ -131,8 +131,10 @@ def affine_forward(Phi: Array, phi: Array, v0: Array) -> Array:
     return jax.lax.associative_scan(_compose, (Phi, phi))[1]
 
 
-def affine_backward(Phi: Array, phi: Array, v_end: Array) -> Array:
-    """v_k = Phi_k v_{k+1} + phi_k for k = N-1 ... 0 from v_N = v_end: v_0 ... v_{N-1}  (N, n)."""
+def affine_backward(Phi: Array, phi: Array, v_end: Array, unroll: int = 1) -> Array:
+    """v_k = Phi_k v_{k+1} + phi_k for k = N-1 ... 0 from v_N = v_end: v_0 ... v_{N-1}  (N, n)
+    (``unroll`` is accepted and unused)."""
+    del unroll
     phi = phi.at[-1].add(Phi[-1] @ v_end)
     Phi = Phi.at[-1].set(jnp.zeros_like(Phi[-1]))
     return jax.lax.associative_scan(lambda late, early: _compose(late, early), (Phi, phi),

@@ -8,8 +8,9 @@ last trial; padded rows are dropped).  One chunk is one call of
 
 whose batch axis is sharded over ``Mesh(local devices, ('trials',))`` with
 ``NamedSharding(mesh, PartitionSpec('trials'))`` (controller replicated) and run per device by
-``shard_map``, so ``chunk_size`` must be a multiple of the local device count.  Only per-trial scalars leave the devices.  Each trial's
-computation is independent of the others in its chunk, so sharding changes no result.
+``shard_map``, so ``chunk_size`` must be a multiple of the local device count.  Only per-trial
+scalars leave the devices.  Each trial's computation is independent of the others in its chunk,
+so sharding changes no result.
 
 Several processes (hosts): each process ``p`` of ``P`` runs chunks c with c mod P = p on its own
 devices and writes ``rows.p<p>.csv`` / ``manifest.p<p>.json``; ``summarize(out_dir)`` merges
