@@ -7,7 +7,10 @@ as dense loops over each stage's blocks: one call per QP (per batch of QPs under
 ``IPMOptions.kernel`` chooses it ("auto": this kernel on CPUs, XLA's on GPUs).
 
 The C++ source is compiled on first use with the system's C++ compiler (``$CXX``, else ``c++``)
-against the XLA FFI headers that ship with jaxlib, for the host CPU (``-march=native``), and
+against the XLA FFI headers that ship with jaxlib, for the host CPU (``-march=native``), once
+with the SRBD's stage sizes (nx, nu, nc) = (12, 12, 24) as compile-time constants (the loops of
+its small products unrolled and vectorised: 1.4x faster per iteration than the same code with
+run-time sizes, which serves every other size), and
 cached in ``$NMPC_JAX_CACHE_DIR`` (default ``~/.cache/nmpc_jax``) under a key of the source, the
 compiler, the flags, jaxlib's version and the CPU's feature flags.  Where no compiler works,
 ``available()`` is False (the reason in ``unavailable_reason()``), ``kernel="auto"`` falls back to
@@ -38,10 +41,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from nmpc_jax.qp.types import OCPQP, QPIterate, QPSolution
-from nmpc_jax.types import SolverStats
+from nmpc_jax.types import NC, NU, NX, SolverStats
 
 SOURCE = Path(__file__).with_name("ocp_ipm.cc")
-FLAGS = ("-O3", "-march=native", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC", "-w")
+# The kernel is also compiled for the SRBD's stage sizes as constants (NMPC_STAGE_SIZES: fully
+# unrollable loops); other sizes run the same code with run-time sizes.
+FLAGS = ("-O3", "-march=native", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC", "-w",
+         f"-DNMPC_STAGE_SIZES={NX},{NU},{NC}")
 _TARGETS = {np.dtype(np.float64): ("nmpc_ocp_ipm_f64", "NmpcOcpIpmF64"),
             np.dtype(np.float32): ("nmpc_ocp_ipm_f32", "NmpcOcpIpmF32")}
 _state: dict = {}

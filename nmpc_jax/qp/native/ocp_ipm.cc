@@ -204,10 +204,18 @@ T max_step(const T* __restrict__ v, const T* __restrict__ dv, int64_t n) {
   return nmin(T(1), -worst);
 }
 
-template <typename T>
+// One robot's QP.  The stage sizes are compile-time constants where the template arguments
+// are positive (``OcpIpm`` instantiates the sizes the library is built for, NMPC_STAGE_SIZES:
+// with fixed loop bounds the compiler unrolls and vectorises the small products, 1.4x faster
+// per iteration at the SRBD's 12 / 12 / 24), and run-time values otherwise.
+template <typename T, int64_t NX = 0, int64_t NU = 0, int64_t NC = 0>
 struct Problem {
-  int64_t N, nx, nu, nc, n;
+  int64_t N, nx_, nu_, nc_;
   const T *Q, *S, *R, *q, *r, *A, *B, *b, *C, *D, *d, *x0;
+  int64_t nx() const { return NX > 0 ? NX : nx_; }
+  int64_t nu() const { return NU > 0 ? NU : nu_; }
+  int64_t nc() const { return NC > 0 ? NC : nc_; }
+  int64_t n() const { return nx() + nu(); }
 };
 
 template <typename T>
@@ -221,9 +229,9 @@ struct Iterate {
 
 // Work arrays are kept per thread and reused across calls (resize keeps the capacity): fresh
 // allocations of this size cost more in page faults than a whole IPM iteration.
-template <typename T>
+template <typename T, typename Prob>
 struct Solver {
-  Problem<T> p;
+  Prob p;
   // Stacked blocks: H (N, n, n), g (N, n), M (N, nx, n), G (N, nc, n).
   std::vector<T> H, g, M, G;
   // M^T (N, n, nx) and G^T (N, n, nc): products M z and G z as sums of rows (register
@@ -243,9 +251,9 @@ struct Solver {
   std::vector<T> hg, dx, du, ds, dlam, ds_aff, dlam_aff, target, w;
   std::vector<T> PM, Z, zv, Y, U, tmp, Gs;
 
-  void setup(const Problem<T>& prob) {
+  void setup(const Prob& prob) {
     p = prob;
-    const int64_t N = p.N, nx = p.nx, nu = p.nu, nc = p.nc, n = p.n;
+    const int64_t N = p.N, nx = p.nx(), nu = p.nu(), nc = p.nc(), n = p.n();
     H.assign(N * n * n, 0); g.resize(N * n); M.resize(N * nx * n); G.resize(N * nc * n);
     for (int64_t k = 0; k < N; ++k) {
       T* Hk = &H[k * n * n];
@@ -292,7 +300,7 @@ struct Solver {
   // ``ipm._measure``: residuals of ``it``, its costates written into it.pi, and the statistics
   // (primal, dual, complementarity).
   void measure(Iterate<T>& it, T stats[3]) {
-    const int64_t N = p.N, nx = p.nx, nu = p.nu, nc = p.nc, n = p.n;
+    const int64_t N = p.N, nx = p.nx(), nu = p.nu(), nc = p.nc(), n = p.n();
     T* z = tmp.data();
     T primal = 0, comp = 0;
     for (int64_t k = 0; k < N; ++k) {
@@ -345,7 +353,7 @@ struct Solver {
 
   // hg = grad + G^T ((lam r_c - target) / s)   (``step_gradient``; target nullptr means 0).
   void step_gradient(const Iterate<T>& it, const T* tgt) {
-    const int64_t N = p.N, nc = p.nc, n = p.n;
+    const int64_t N = p.N, nc = p.nc(), n = p.n();
     for (int64_t k = 0; k < N; ++k) {
       T* wk = &w[k * nc];
       for (int64_t c = 0; c < nc; ++c) {
@@ -362,7 +370,7 @@ struct Solver {
   // H~_k = H_k + G_k^T diag(lam_k / s_k) G_k (from row and column ``barrier_lo`` on) formed in
   // Z stage by stage.
   void factorize(const Iterate<T>& it) {
-    const int64_t N = p.N, nx = p.nx, nu = p.nu, n = p.n, w1 = nx + 1;
+    const int64_t N = p.N, nx = p.nx(), nu = p.nu(), n = p.n(), w1 = nx + 1;
     const T* QN = p.Q + N * nx * nx;
     std::copy(QN, QN + nx * nx, &P[N * nx * nx]);
     std::copy(grad_n.begin(), grad_n.end(), &pv[N * nx]);
@@ -376,7 +384,7 @@ struct Solver {
       gemm<T, false>(nx, n, nx, T(1), Pn, nx, Mk, n, PM.data(), n, false);
       const T* Hk = &H[k * n * n];
       std::copy(Hk, Hk + n * n, Z.begin());
-      const int64_t lo = barrier_lo, nc = p.nc;
+      const int64_t lo = barrier_lo, nc = p.nc();
       if (nc && lo < n) {
         for (int64_t c = 0; c < nc; ++c) {
           const int64_t j = k * nc + c;
@@ -452,7 +460,7 @@ struct Solver {
   // ``riccati.solve_vector`` for the gradient hg (q_N = grad_n, b = r_dyn), reusing the factor:
   // new p and the feed-forward column k of [K k].
   void solve_vector() {
-    const int64_t N = p.N, nx = p.nx, nu = p.nu, n = p.n, w1 = nx + 1;
+    const int64_t N = p.N, nx = p.nx(), nu = p.nu(), n = p.n(), w1 = nx + 1;
     std::copy(grad_n.begin(), grad_n.end(), &pv[N * nx]);
     T* Pb = tmp.data();
     T* y = Y.data();
@@ -484,7 +492,7 @@ struct Solver {
 
   // ``riccati.forward`` from dx_0 = 0, then ``slack_step``: dx, du, ds, dlam for ``tgt``.
   void forward_and_slacks(const Iterate<T>& it, const T* tgt, T* ds_out, T* dlam_out) {
-    const int64_t N = p.N, nx = p.nx, nu = p.nu, nc = p.nc, n = p.n;
+    const int64_t N = p.N, nx = p.nx(), nu = p.nu(), nc = p.nc(), n = p.n();
     std::fill(dx.begin(), dx.begin() + nx, T(0));
     T* z = tmp.data();
     for (int64_t k = 0; k < N; ++k) {
@@ -516,12 +524,12 @@ struct Options {
   bool state_constraints, warm;
 };
 
-template <typename T>
-void solve_one(const Problem<T>& p, const T* ws_x, const T* ws_u, const T* ws_pi,
+template <typename T, typename Prob>
+void solve_one(const Prob& p, const T* ws_x, const T* ws_u, const T* ws_pi,
                const T* ws_lam, const T* ws_s, const Options& o, T* out_x, T* out_u, T* out_pi,
                T* out_lam, T* out_s, int32_t* out_status, int32_t* out_iterations,
                T* out_stats) {
-  const int64_t N = p.N, nx = p.nx, nu = p.nu, nc = p.nc, n = p.n;
+  const int64_t N = p.N, nx = p.nx(), nu = p.nu(), nc = p.nc(), n = p.n();
   const int64_t nct = N * nc;
   const T tol = static_cast<T>(o.tol), tau = static_cast<T>(o.tau);
   // ``_scales``
@@ -531,7 +539,7 @@ void solve_one(const Problem<T>& p, const T* ws_x, const T* ws_u, const T* ws_pi
   const T mu_scale = nmax(primal_scale, dual_scale);
   const T denom = static_cast<T>(std::max<int64_t>(nct, 1));
 
-  static thread_local Solver<T> sv;
+  static thread_local Solver<T, Prob> sv;
   sv.setup(p);
   bool data_ok = all_finite(p.Q, (N + 1) * nx * nx) && all_finite(p.S, N * nu * nx) &&
                  all_finite(p.R, N * nu * nu) && all_finite(p.q, (N + 1) * nx) &&
@@ -729,8 +737,8 @@ ffi::Error OcpIpm(ffi::Buffer<DT> Q, ffi::Buffer<DT> S, ffi::Buffer<DT> R, ffi::
     return ffi::Error::InvalidArgument("ocp_ipm: inconsistent batch dimensions");
   Options o{max_iterations, tol, tau, warm_start_floor, infeasibility_threshold,
             state_constraints != 0, warm != 0};
-  parallel_for(pool, batch, [&](int64_t i) {
-    Problem<T> p{N, nx, nu, nc, nx + nu};
+  // solve(i, prototype): robot i, with the stage sizes of ``prototype``'s type.
+  auto solve = [&](int64_t i, auto p) {
     p.Q = Q.typed_data() + i * per;
     p.S = S.typed_data() + i * N * nu * nx;
     p.R = R.typed_data() + i * N * nu * nu;
@@ -750,7 +758,18 @@ ffi::Error OcpIpm(ffi::Buffer<DT> Q, ffi::Buffer<DT> S, ffi::Buffer<DT> R, ffi::
                  olam->typed_data() + i * N * nc, os->typed_data() + i * N * nc,
                  ostatus->typed_data() + i, oits->typed_data() + i,
                  ostats->typed_data() + i * 3);
-  });
+  };
+  // The stage sizes this library is specialised for (NMPC_STAGE_SIZES, set by the build: the
+  // SRBD's), any other sizes by the run-time-size code.
+#ifdef NMPC_STAGE_SIZES
+  constexpr int64_t kSizes[3] = {NMPC_STAGE_SIZES};
+  if (nx == kSizes[0] && nu == kSizes[1] && nc == kSizes[2]) {
+    using Fixed = Problem<T, kSizes[0], kSizes[1], kSizes[2]>;
+    parallel_for(pool, batch, [&](int64_t i) { solve(i, Fixed{N, nx, nu, nc}); });
+    return ffi::Error::Success();
+  }
+#endif
+  parallel_for(pool, batch, [&](int64_t i) { solve(i, Problem<T>{N, nx, nu, nc}); });
   return ffi::Error::Success();
 }
 
