@@ -31,7 +31,14 @@ def test_notebooks_are_stored_without_outputs_and_have_a_short_switch():
         assert any('os.environ.get("NMPC_NOTEBOOK_SHORT") == "1"' in c.source for c in code), name
 
 
-@pytest.mark.parametrize("name", NAMES)
+# 02 (an MJX closed loop over a pallet, test_sim's ground) and 04 (forward-mode tuning,
+# test_tune's) each compile programs of their own for 1.5-2.5 min of a 2-core machine: they run
+# with -m slow.
+SLOW = {"02_closed_loop", "04_tuning"}
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n
+                                  for n in NAMES])
 def test_notebook_runs(name, tmp_path, monkeypatch):
     monkeypatch.setenv("NMPC_NOTEBOOK_SHORT", "1")
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")

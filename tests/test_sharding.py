@@ -41,6 +41,10 @@ def runs(tmp_path_factory):
     return cfg, base, single, out
 
 
+# Slow (about 3 min of a 2-core CI machine: the subprocess compiles the 4-device MJX program and
+# runs 64 trials on 4 virtual devices); the default run keeps the sharding mechanism's own test
+# below (the custom calls run per device, identical results on 4 devices).
+@pytest.mark.slow
 def test_sharded_run_used_four_devices(runs):
     _, base, _, _ = runs
     manifest = json.loads((base / "sharded" / "manifest.json").read_text())
@@ -48,6 +52,7 @@ def test_sharded_run_used_four_devices(runs):
     assert manifest["finished"] == [0]
 
 
+@pytest.mark.slow
 def test_sharded_rows_equal_single_device_rows(runs):
     cfg, base, _, _ = runs
     one = runner.read_rows(base / "single")
