@@ -56,6 +56,30 @@ def test_sweeps_equal_sequential(size, backend):
     assert _rel(xs_p, xs_s) <= 1e-12 and _rel(us_p, us_s) <= 1e-12
 
 
+@pytest.mark.parametrize("backend", ["sequential", *BACKENDS])
+@pytest.mark.parametrize("split", ["all", "inputs", "other"])
+@pytest.mark.parametrize("size", [(7, 4, 2, 4), (5, 17, 3, 2)], ids=["nx4-nu2", "nx17-nu3"])
+def test_factorize_forms_the_barrier_hessian(size, split, backend):
+    """factorize(H, ..., barrier) is the factorisation of H + G^T diag(sigma) G on the barrier's
+    columns (formed here in NumPy): all of z, the inputs' block (the IPM's two cases, which the
+    fused kernel forms in registers) and any other trailing block (formed before the kernel)."""
+    lq = {"sequential": riccati, **BACKENDS}[backend]
+    qp, H, h, M = _lq(size, 7)
+    N, nx, nu, nc = size
+    lo = {"all": 0, "inputs": nx, "other": 1}[split]
+    rng = np.random.default_rng(11)
+    G = rng.standard_normal((N, nc, nx + nu - lo))
+    sigma = rng.uniform(0.1, 10.0, (N, nc))
+    H_tilde = np.array(H)
+    H_tilde[:, lo:, lo:] += np.einsum("kci,kc,kcj->kij", G, sigma, G)
+    barrier = riccati.Barrier(jnp.asarray(G), jnp.asarray(sigma))
+    f_b, v_b = jax.jit(lq.factorize)(H, h, qp.Q[-1], qp.q[-1], M, qp.b, barrier=barrier)
+    f_s, v_s = riccati.factorize(jnp.asarray(H_tilde), h, qp.Q[-1], qp.q[-1], M, qp.b)
+    for name in ("P", "L_inv", "K"):
+        assert _rel(getattr(f_b, name), getattr(f_s, name)) <= 1e-12, name
+    assert _rel(v_b.p, v_s.p) <= 1e-12 and _rel(v_b.k, v_s.k) <= 1e-12
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_affine_backward_equals_loop(backend):
     rng = np.random.default_rng(3)

@@ -303,7 +303,6 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
     nc_total = qp.d.size
     mu_scale = jnp.maximum(primal_scale, dual_scale)
     st = _stack(qp)
-    nx = qp.x0.shape[0]
 
     data_ok = _all_finite(qp) & (
         _all_finite(warm_start) if warm_start is not None else jnp.asarray(True)
@@ -356,19 +355,17 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
 
     def body(carry):
         it, k, status, stats, res = carry
-        sigma_barrier = it.lam / it.s
-        if options.state_constraints:
-            h_tilde = st.H + jnp.einsum("kci,kcj->kij", st.G * sigma_barrier[..., None], st.G)
-        else:
-            barrier_uu = jnp.einsum("kci,kcj->kij", qp.D * sigma_barrier[..., None], qp.D)
-            h_tilde = st.H.at[:, nx:, nx:].add(barrier_uu)
+        # H~ = H + G^T Sigma G (on the inputs' block D^T Sigma D without state constraints),
+        # formed by the backend's factorisation.
+        barrier = riccati.Barrier(st.G if options.state_constraints else qp.D, it.lam / it.s)
         mu = jnp.sum(it.s * it.lam) / max(nc_total, 1)
 
         # Predictor (affine scaling, target s lam = 0); the factorisation is fused with its
         # vector pass.
         zero = jnp.zeros_like(it.s)
         factor, vec = lq.factorize(
-            h_tilde, step_gradient(it, res, zero), qp.Q[-1], res.grad_n, st.M, res.r_dyn, unroll
+            st.H, step_gradient(it, res, zero), qp.Q[-1], res.grad_n, st.M, res.r_dyn, unroll,
+            barrier=barrier,
         )
         _, _, ds_aff, dlam_aff = direction(factor, it, res, zero, vec)
         alpha_aff = jnp.minimum(

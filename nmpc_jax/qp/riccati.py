@@ -48,6 +48,26 @@ class RiccatiVector(NamedTuple):
     k: Array
 
 
+class Barrier(NamedTuple):
+    """The interior-point method's term of the Newton matrix, H~ = H + G^T diag(sigma) G on the
+    trailing columns: G (N, nc, n - lo) holds the columns lo, ..., n - 1 of the stage's
+    constraint rows [C D] (lo = 0: all; lo = nx: the inputs' block D), sigma (N, nc) = lambda / s.
+    ``factorize`` forms H~ itself, so a backend can do it where it reads H (the fused GPU
+    kernels do it in registers instead of writing H~ to memory every iteration)."""
+
+    G: Array
+    sigma: Array
+
+
+def with_barrier(H: Array, barrier: Barrier | None) -> Array:
+    """H~ = H + G^T diag(sigma) G on the block of ``barrier``'s columns (H for None)."""
+    if barrier is None:
+        return H
+    lo = H.shape[-1] - barrier.G.shape[-1]
+    term = jnp.einsum("kci,kcj->kij", barrier.G * barrier.sigma[..., None], barrier.G)
+    return H + term if lo == 0 else H.at[:, lo:, lo:].add(term)
+
+
 def _symmetrize(m: Array) -> Array:
     return 0.5 * (m + m.T)
 
@@ -69,15 +89,17 @@ def stage_factor(P: Array, p: Array, Hk: Array, hk: Array, Mk: Array, bk: Array,
 
 
 def factorize(
-    H: Array, h: Array, Q_N: Array, q_N: Array, M: Array, b: Array, unroll: int = 1
+    H: Array, h: Array, Q_N: Array, q_N: Array, M: Array, b: Array, unroll: int = 1,
+    barrier: Barrier | None = None,
 ) -> tuple[RiccatiFactor, RiccatiVector]:
     """Backward sweep: the factorisation and, in the same sweep, the first vector pass.
 
     H (N, n, n) stage Hessians of z = (x, u), h (N, n), Q_N (nx, nx), q_N (nx,), M (N, nx, n),
-    b (N, nx), with n = nx + nu.  A non-positive-definite Z_uu gives NaN factors (check
-    ``jnp.isfinite``); nothing raises.
+    b (N, nx), with n = nx + nu; with ``barrier``, of H~ = ``with_barrier(H, barrier)``.  A
+    non-positive-definite Z_uu gives NaN factors (check ``jnp.isfinite``); nothing raises.
     """
     nx = Q_N.shape[-1]
+    H = with_barrier(H, barrier)
 
     def body(carry, stage):
         P, p = carry

@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
+from nmpc_jax.qp.riccati import Barrier, with_barrier
 from nmpc_jax.types import Array
 
 # Warps per program: one robot's 16 x 16 blocks fill one warp (8 entries a thread); on an H200
@@ -165,8 +166,12 @@ def _cholesky_inverse(Z: Array, n_real: int) -> Array:
 # ----------------------------------------------------------------------------------------------
 
 
-def _factorize_kernel(H_ref, h_ref, QN_ref, qN_ref, M_ref, b_ref,
-                      P_ref, Li_ref, K_ref, p_ref, k_ref, *, N, nx_p, nu):
+def _factorize_kernel(*refs, N, nx_p, nu, barrier):
+    """``barrier``: None, "inputs" (refs G_u, sigma: H~ = H + D^T Sigma D on the inputs' block)
+    or "all" (refs G_x, G_u, sigma: H~ = H + G^T Sigma G), formed per stage in registers."""
+    n_in = 6 + {None: 0, "inputs": 2, "all": 3}[barrier]
+    (H_ref, h_ref, QN_ref, qN_ref, M_ref, b_ref, *G_refs), outs = refs[:n_in], refs[n_in:]
+    P_ref, Li_ref, K_ref, p_ref, k_ref = outs
     P_N, p_N = QN_ref[...], qN_ref[...]
     P_ref[N] = P_N
     p_ref[N] = p_N
@@ -175,6 +180,15 @@ def _factorize_kernel(H_ref, h_ref, QN_ref, qN_ref, M_ref, b_ref,
         P, p = carry
         s = N - 1 - i
         Q, S, R = H_ref[s, :nx_p, :nx_p], H_ref[s, nx_p:, :nx_p], H_ref[s, nx_p:, nx_p:]
+        if barrier is not None:
+            sigma = G_refs[-1][s]
+            G_u = G_refs[-2][s]
+            G_u_s = G_u * sigma[:, None]
+            R = R + _mm(G_u_s.T, G_u)
+            if barrier == "all":
+                G_x = G_refs[0][s]
+                Q = Q + _mm((G_x * sigma[:, None]).T, G_x)
+                S = S + _mm(G_u_s.T, G_x)
         q, r = h_ref[s, :nx_p], h_ref[s, nx_p:]
         A, B, b = M_ref[s, :, :nx_p], M_ref[s, :, nx_p:], b_ref[s]
         PA, PB = _mm(P, A), _mm(P, B)
@@ -256,14 +270,37 @@ def _pad_dynamics(M: Array, b: Array, nx: int, nx_p: int, nu_p: int):
     return _pad_axis(_pad_z(M, -1, nx, nx_p, nu_p), -2, nx_p), _pad_axis(b, -1, nx_p)
 
 
+def _padded_barrier(barrier: Barrier, nx: int, nx_p: int, nu_p: int, n: int):
+    """(kernel mode, padded G blocks and sigma) for the columns ``barrier`` covers: the inputs'
+    block (lo = nx) or all (lo = 0); (None, ()) for any other split."""
+    lo = n - barrier.G.shape[-1]
+    if lo not in (0, nx):
+        return None, ()
+    nc_p = _padded(barrier.G.shape[-2])
+    sigma = _pad_axis(barrier.sigma, -1, nc_p)
+
+    def block(G, size):
+        return _pad_axis(_pad_axis(G, -1, size), -2, nc_p)
+
+    if lo == nx:
+        return "inputs", (block(barrier.G, nu_p), sigma)
+    return "all", (block(barrier.G[..., :nx], nx_p), block(barrier.G[..., nx:], nu_p), sigma)
+
+
 def factorize(
-    H: Array, h: Array, Q_N: Array, q_N: Array, M: Array, b: Array, unroll: int = 1
+    H: Array, h: Array, Q_N: Array, q_N: Array, M: Array, b: Array, unroll: int = 1,
+    barrier: Barrier | None = None,
 ) -> tuple[PaddedFactor, PaddedVector]:
-    """``riccati.factorize`` as one kernel (``unroll`` is accepted and unused)."""
+    """``riccati.factorize`` as one kernel (``unroll`` is accepted and unused); the barrier term
+    is formed inside the kernel (for the IPM's two column splits, else before it)."""
     del unroll
     N = H.shape[0]
     nx, nu, nx_p, nu_p = _sizes(M)
     dt = H.dtype
+    mode, G_blocks = (None, ()) if barrier is None else _padded_barrier(
+        barrier, nx, nx_p, nu_p, H.shape[-1])
+    if barrier is not None and mode is None:
+        H = with_barrier(H, barrier)
     H_p = _pad_z(_pad_z(H, -1, nx, nx_p, nu_p), -2, nx, nx_p, nu_p)
     h_p = _pad_z(h, -1, nx, nx_p, nu_p)
     QN_p = _pad_axis(_pad_axis(Q_N, -1, nx_p), -2, nx_p)
@@ -275,7 +312,7 @@ def factorize(
         jax.ShapeDtypeStruct((N, nu_p), dt),
     )
     P, L_inv, K, p, k = _call(_factorize_kernel, shapes, H_p, h_p, QN_p, qN_p, M_p, b_p,
-                              N=N, nx_p=nx_p, nu=nu)
+                              *G_blocks, N=N, nx_p=nx_p, nu=nu, barrier=mode)
     factor = PaddedFactor(P[:, :nx, :nx], L_inv[:, :nu, :nu], K[:, :nu, :nx], P, L_inv, K)
     return factor, PaddedVector(p[:, :nx], k[:, :nu], p, k)
 

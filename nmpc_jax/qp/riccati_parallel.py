@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import cho_solve
 
-from nmpc_jax.qp.riccati import RiccatiFactor, RiccatiVector, stage_factor
+from nmpc_jax.qp.riccati import Barrier, RiccatiFactor, RiccatiVector, stage_factor, with_barrier
 from nmpc_jax.types import Array
 
 
@@ -104,11 +104,13 @@ def cost_to_go(H: Array, h: Array, Q_N: Array, q_N: Array, M: Array, b: Array):
 
 
 def factorize(
-    H: Array, h: Array, Q_N: Array, q_N: Array, M: Array, b: Array, unroll: int = 1
+    H: Array, h: Array, Q_N: Array, q_N: Array, M: Array, b: Array, unroll: int = 1,
+    barrier: Barrier | None = None,
 ) -> tuple[RiccatiFactor, RiccatiVector]:
     """``riccati.factorize`` in parallel time (``unroll`` is accepted and unused)."""
     del unroll
     nx = Q_N.shape[-1]
+    H = with_barrier(H, barrier)
     P, p = cost_to_go(H, h, Q_N, q_N, M, b)
     _, _, L_inv, _, gains = jax.vmap(stage_factor, in_axes=(0, 0, 0, 0, 0, 0, None))(
         P[1:], p[1:], H, h, M, b, nx)
