@@ -4,9 +4,10 @@ On one warm tick of the benchmark scenario (``warm_ticks`` into the closed loop,
 and ``throughput`` use) this times, each jitted on its own and each call ended by
 ``block_until_ready``: ``rti.rti_step``, ``rti.prepare`` and ``rti.feedback`` on the same
 inputs, and the pieces of one IPM iteration (``qp.ipm``) on that tick's QP at its solution's
-multipliers and slacks: the barrier Hessian H~ = H + D^T Sigma D, the Riccati factorisation
-(with its first vector pass), a second vector pass, a forward pass (the sweeps of the
-``--riccati`` backend), and the residual measurement (with its costate scan).  A near-empty
+multipliers and slacks: the Riccati factorisation as the IPM calls it (forming the barrier
+Hessian H~ = H + D^T Sigma D, with its first vector pass), a second vector pass, a forward pass
+(the sweeps of the ``--riccati`` backend), and the residual measurement (with its costate scan);
+and, inside the factorisation's time, the barrier Hessian formed on its own in XLA.  A near-empty
 jitted call gives the dispatch cost.
 
     python -m benchmarks.phases --N 50 --dtype float64 --repeats 300      # JSON on stdout
@@ -24,6 +25,7 @@ Medians and minima over ``repeats`` calls, in microseconds; "per_stage" divides 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -50,7 +52,7 @@ def run(N: int, dtype: str, repeats: int, warm_ticks: int = 10, solver=None,
     import jax.numpy as jnp
 
     from benchmarks import common
-    from nmpc_jax.qp import implicit, ipm
+    from nmpc_jax.qp import implicit, ipm, riccati
 
     solver = common.SolverConfig() if solver is None else solver
     loop = common.ClosedLoop(N, dtype, solver.options())
@@ -72,12 +74,13 @@ def run(N: int, dtype: str, repeats: int, warm_ticks: int = 10, solver=None,
     # The LQ sweeps of the solver's backend (``--riccati``): sequential or associative scans, or
     # fused kernels.
     lq = ipm.RICCATI_BACKENDS[implicit.resolve_backend(solver.riccati)]
-    h_tilde = jax.jit(barrier_hessian)(st, qp, it.lam, it.s)
+    barrier = riccati.Barrier(qp.D, it.lam / it.s)
     factorize = jax.jit(lq.factorize)
-    factor, vector = factorize(h_tilde, st.g, qp.Q[-1], qp.q[-1], st.M, qp.b)
+    factor, vector = factorize(st.H, st.g, qp.Q[-1], qp.q[-1], st.M, qp.b, barrier=barrier)
     pieces = {
         "barrier_hessian": (jax.jit(barrier_hessian), st, qp, it.lam, it.s),
-        "factorize": (factorize, h_tilde, st.g, qp.Q[-1], qp.q[-1], st.M, qp.b),
+        "factorize": (jax.jit(functools.partial(lq.factorize, barrier=barrier)), st.H, st.g,
+                      qp.Q[-1], qp.q[-1], st.M, qp.b),
         "solve_vector": (jax.jit(lq.solve_vector), factor, st.g, qp.q[-1], st.M, qp.b),
         "forward": (jax.jit(lq.forward), factor, vector, st.M, qp.b, qp.x0),
         "measure": (jax.jit(lambda qp, st, it: ipm._measure(qp, st, it, 1, lq)), qp, st, it),
@@ -101,12 +104,11 @@ def run(N: int, dtype: str, repeats: int, warm_ticks: int = 10, solver=None,
     if profile_steps:
         out["kernel_profile"] = kernel_profile(phases["rti_step"][0], profile_steps)
     p = out["ipm_pieces"]
-    # One IPM iteration makes one factorisation, one more vector pass, two forward passes, one
-    # barrier Hessian and one measurement (qp.ipm._solve_qp's loop body).
+    # One IPM iteration makes one factorisation (which forms the barrier Hessian), one more
+    # vector pass, two forward passes and one measurement (qp.ipm._solve_qp's loop body).
     out["ipm_iteration_from_pieces_us"] = (
-        p["barrier_hessian"]["median_us"] + p["factorize"]["median_us"]
-        + p["solve_vector"]["median_us"] + 2 * p["forward"]["median_us"]
-        + p["measure"]["median_us"])
+        p["factorize"]["median_us"] + p["solve_vector"]["median_us"]
+        + 2 * p["forward"]["median_us"] + p["measure"]["median_us"])
     return out
 
 

@@ -9,6 +9,9 @@ one program per problem.  (One H100, N = 50, float32, the HyQ closed loop: RTI s
 against 5.07 ms with ``riccati_parallel`` and 10.76 ms with the sequential XLA sweeps;
 57,957 against 41,626 batched steps per second at 16,384 robots; ``benchmarks/README.md``.)
 
+The factorisation also forms the IPM's barrier term (``riccati.Barrier``): each stage's
+G^T diag(sigma) G is added to the blocks of H in registers, so H~ is never written to memory.
+
 Triton tensors have power-of-two sizes (and ``tl.dot`` at least 16): the wrappers pad x and u
 each to ``_padded(n)``; the padded rows of P, K and the states are zero and the padded block of
 Z_uu is the identity (so the Cholesky factor stays regular).  The factors keep their padded
