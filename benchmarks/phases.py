@@ -25,7 +25,6 @@ Medians and minima over ``repeats`` calls, in microseconds; "per_stage" divides 
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import os
 import sys
@@ -49,7 +48,6 @@ def run(N: int, dtype: str, repeats: int, warm_ticks: int = 10, solver=None,
     """The figures of the module docstring; ``solver``: a ``common.SolverConfig`` (default:
     nmpc_jax's options); ``profile_steps`` > 0 adds ``kernel_profile`` of the RTI step."""
     import jax
-    import jax.numpy as jnp
 
     from benchmarks import common
     from nmpc_jax.qp import implicit, ipm, riccati
@@ -65,22 +63,17 @@ def run(N: int, dtype: str, repeats: int, warm_ticks: int = 10, solver=None,
     qp = prepared.qp._replace(x0=tick.x0 - prepared.linearization.xs[0])
     st = ipm._stack(qp)
     it = result.qp_iterate
-    nx = qp.x0.shape[0]
-
-    def barrier_hessian(st, qp, lam, s):
-        barrier = jnp.einsum("kci,kcj->kij", qp.D * (lam / s)[..., None], qp.D)
-        return st.H.at[:, nx:, nx:].add(barrier)
-
     # The LQ sweeps of the solver's backend (``--riccati``): sequential or associative scans, or
-    # fused kernels.
+    # fused kernels.  The barrier term is an argument, as in the IPM (a constant closed over
+    # would let XLA fold its formation away).
     lq = ipm.RICCATI_BACKENDS[implicit.resolve_backend(solver.riccati)]
     barrier = riccati.Barrier(qp.D, it.lam / it.s)
-    factorize = jax.jit(lq.factorize)
-    factor, vector = factorize(st.H, st.g, qp.Q[-1], qp.q[-1], st.M, qp.b, barrier=barrier)
+    factorize = jax.jit(lambda H, h, Q_N, q_N, M, b, barrier: lq.factorize(
+        H, h, Q_N, q_N, M, b, barrier=barrier))
+    factor, vector = factorize(st.H, st.g, qp.Q[-1], qp.q[-1], st.M, qp.b, barrier)
     pieces = {
-        "barrier_hessian": (jax.jit(barrier_hessian), st, qp, it.lam, it.s),
-        "factorize": (jax.jit(functools.partial(lq.factorize, barrier=barrier)), st.H, st.g,
-                      qp.Q[-1], qp.q[-1], st.M, qp.b),
+        "barrier_hessian": (jax.jit(riccati.with_barrier), st.H, barrier),
+        "factorize": (factorize, st.H, st.g, qp.Q[-1], qp.q[-1], st.M, qp.b, barrier),
         "solve_vector": (jax.jit(lq.solve_vector), factor, st.g, qp.q[-1], st.M, qp.b),
         "forward": (jax.jit(lq.forward), factor, vector, st.M, qp.b, qp.x0),
         "measure": (jax.jit(lambda qp, st, it: ipm._measure(qp, st, it, 1, lq)), qp, st, it),
