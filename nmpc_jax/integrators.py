@@ -16,6 +16,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
+from nmpc_jax import linalg
 from nmpc_jax.types import Array
 
 RHS = Callable[..., Array]
@@ -60,9 +61,9 @@ def implicit_midpoint(
     """
     z = x + dt * g(x, u, *args)
     residual = lambda z_: _midpoint_residual(g, z_, x, u, args, dt)  # noqa: E731
-    lu = jax.scipy.linalg.lu_factor(jax.jacfwd(residual)(z))
+    f_z_inv = linalg.inv(jax.jacfwd(residual)(z))
     for _ in range(newton_iterations):
-        z = z - jax.scipy.linalg.lu_solve(lu, residual(z))
+        z = z - f_z_inv @ residual(z)
     return z
 
 
@@ -82,7 +83,7 @@ def _implicit_midpoint_jvp(g, newton_iterations, primals, tangents):
     g_x = jax.vmap(lambda e: g_lin(e, zero_u, zero_args), out_axes=1)(eye)
     f_z = eye - 0.5 * dt * g_x
     d_residual = -dx - dt * g_lin(0.5 * dx, du, dargs) - ddt * g_mid
-    return z, -jnp.linalg.solve(f_z, d_residual)
+    return z, -linalg.solve(f_z, d_residual)
 
 
 def discretize(
@@ -115,11 +116,14 @@ def implicit_midpoint_jacobians(
     """
     z = implicit_midpoint(g, x, u, args, dt, newton_iterations)
     mid = 0.5 * (x + z)
-    g_x, g_u = jax.jacfwd(lambda m, u_: g(m, u_, *args), argnums=(0, 1))(mid, u)
+    # One Jacobian per argument: each pushes forward tangents of its own argument only, so the
+    # other's paths through g drop out (symbolic zeros).
+    g_x = jax.jacfwd(lambda m: g(m, u, *args))(mid)
+    g_u = jax.jacfwd(lambda u_: g(mid, u_, *args))(u)
     eye = jnp.eye(x.shape[0], dtype=x.dtype)
     half = 0.5 * dt * g_x
     rhs = jnp.concatenate([eye + half, dt * g_u], axis=1)
-    ab = jax.scipy.linalg.lu_solve(jax.scipy.linalg.lu_factor(eye - half), rhs)
+    ab = linalg.solve(eye - half, rhs)
     return z, ab[:, : x.shape[0]], ab[:, x.shape[0]:]
 
 

@@ -43,13 +43,17 @@ import numpy as np
 from nmpc_jax.qp.types import OCPQP, QPIterate, QPSolution
 from nmpc_jax.types import NC, NU, NX, SolverStats
 
-SOURCE = Path(__file__).with_name("ocp_ipm.cc")
+_HERE = Path(__file__).parent
+SOURCES = (_HERE / "ocp_ipm.cc", _HERE / "dense_solve.cc")
+HEADERS = (_HERE / "parallel_for.h",)
 # The kernel is also compiled for the SRBD's stage sizes as constants (NMPC_STAGE_SIZES: fully
 # unrollable loops); other sizes run the same code with run-time sizes.
 FLAGS = ("-O3", "-march=native", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC", "-w",
          f"-DNMPC_STAGE_SIZES={NX},{NU},{NC}")
 _TARGETS = {np.dtype(np.float64): ("nmpc_ocp_ipm_f64", "NmpcOcpIpmF64"),
             np.dtype(np.float32): ("nmpc_ocp_ipm_f32", "NmpcOcpIpmF32")}
+_DENSE_TARGETS = {np.dtype(np.float64): ("nmpc_dense_solve_f64", "NmpcDenseSolveF64"),
+                  np.dtype(np.float32): ("nmpc_dense_solve_f32", "NmpcDenseSolveF32")}
 _state: dict = {}
 
 
@@ -69,7 +73,7 @@ def _cpu_flags() -> str:
 def _build_key(compiler: str) -> str:
     version = subprocess.run([compiler, "--version"], capture_output=True, text=True,
                              check=True).stdout
-    parts = [SOURCE.read_bytes().decode(), version, " ".join(FLAGS), jax.__version__,
+    parts = [*(f.read_bytes().decode() for f in (*SOURCES, *HEADERS)), version, " ".join(FLAGS), jax.__version__,
              importlib.metadata.version("jaxlib"), platform.machine(), _cpu_flags()]
     return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:20]
 
@@ -90,7 +94,8 @@ def _build() -> Path:
             return lib
         with tempfile.TemporaryDirectory(dir=cache) as tmp:
             out = Path(tmp) / lib.name
-            cmd = [compiler, *FLAGS, "-I", jax.ffi.include_dir(), str(SOURCE), "-o", str(out)]
+            cmd = [compiler, *FLAGS, "-I", jax.ffi.include_dir(), *map(str, SOURCES), "-o",
+                   str(out)]
             done = subprocess.run(cmd, capture_output=True, text=True)
             if done.returncode:
                 raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
@@ -107,7 +112,7 @@ def _load() -> bool:
         return False
     try:
         lib = ctypes.cdll.LoadLibrary(str(_build()))
-        for name, symbol in _TARGETS.values():
+        for name, symbol in (*_TARGETS.values(), *_DENSE_TARGETS.values()):
             jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, symbol)),
                                         platform="cpu")
     except (OSError, RuntimeError, subprocess.SubprocessError) as err:
@@ -169,3 +174,18 @@ def solve_qp(qp: OCPQP, warm_start: QPIterate | None, *, max_iterations: int, to
         stats=SolverStats(iterations=iterations, primal_residual=stats[..., 0],
                           dual_residual=stats[..., 1], complementarity=stats[..., 2]),
     )
+
+
+def dense_solve(a: jax.Array, b: jax.Array) -> jax.Array:
+    """x with a x = b for a (..., n, n), b (..., n, k) of equal leading shape, by the native
+    kernel (``dense_solve.cc``: Gaussian elimination with partial pivoting per system).
+    Vmappable; CPU only; not differentiable by itself (``nmpc_jax.linalg.solve`` wraps it)."""
+    if not available():
+        raise ValueError(f"the native kernels are unavailable: {unavailable_reason()}")
+    dtype = np.dtype(a.dtype)
+    if dtype not in _DENSE_TARGETS or np.dtype(b.dtype) != dtype:
+        raise ValueError(f"dense_solve supports float32 and float64 (equal dtypes), got "
+                         f"{a.dtype} and {b.dtype}.")
+    call = jax.ffi.ffi_call(_DENSE_TARGETS[dtype][0], jax.ShapeDtypeStruct(b.shape, b.dtype),
+                            vmap_method="broadcast_all")
+    return call(a, b)
