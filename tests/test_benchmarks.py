@@ -18,6 +18,7 @@ import pytest
 
 from benchmarks import cli, common, compile_time, latency, peers, phases, report, throughput
 from nmpc_jax.peers import casadi_nlp, casadi_rti
+from nmpc_jax.qp import native
 from nmpc_jax.types import Trajectory
 
 N = 10
@@ -183,9 +184,15 @@ def test_single_robot_floor_is_below_the_measured_time():
     prepare_flops = floor._cost(prepare, 1)["flops_per_robot"]
     out = floor.single_robot_floor(loop, tick, rate, prepare_flops, work["flops_per_robot"],
                                    repeats=3)
+    # On a CPU the RTI step has no XLA loop left (the IPM and the implicit midpoint's solves are
+    # native calls); XLA's IPM scans the N stages.  The SQP's while loop steps once per iteration.
+    native_ipm = native.available()
+    rti = out["rti_step"]
+    assert (rti["loop_steps"] == 0) if native_ipm else (rti["loop_steps"] >= N), rti
+    assert out["sqp"]["loop_steps"] >= out["sqp"]["loop_trips"][0] >= 1, out["sqp"]
     for name in ("rti_step", "sqp"):
         p = out[name]
-        assert p["kernels"] > 100 and p["loop_steps"] >= N, (name, p)
+        assert p["kernels"] > 100, (name, p)
         # A floor, so not above the measured time.  Both sides are timed on a machine shared
         # with the other test worker (the floor's fixed costs as the fastest of 50 runs, the
         # measured time as a median), hence the 20 % allowance; a wrong count or rate is off

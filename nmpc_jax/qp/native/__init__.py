@@ -1,4 +1,6 @@
-"""The CPU kernel of the interior-point method: ``qp.ipm``'s whole solve as one XLA FFI call.
+"""The native CPU kernels: ``qp.ipm``'s whole solve as one XLA FFI call (``ocp_ipm.cc``, below),
+and the batched small dense solve behind ``nmpc_jax.linalg.solve`` (``dense_solve.cc``, one call
+for all of a batch's systems), both in one library.
 
 On a CPU, XLA runs the IPM of ``qp.ipm`` as thousands of sub-microsecond kernels per iteration
 (a sequential scan over the stages), and their launch costs, not the arithmetic, set its time.
