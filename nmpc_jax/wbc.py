@@ -19,11 +19,12 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from nmpc_jax import kinematics
+from nmpc_jax import kinematics, linalg
 from nmpc_jax.model import BaseState, ModelIndices, SRBDParameters, base_state, srbd_state
 from nmpc_jax.ocp import DEFAULT_FORCE_MAX, DEFAULT_FORCE_MIN, DEFAULT_FRICTION, constraint_matrices
 from nmpc_jax.qp.dense import DenseIPMOptions, DenseQP, DenseQPSolution, solve_dense_qp
@@ -380,7 +381,7 @@ def leg_inverse_kinematics(
     legs = np.arange(NUM_FEET)
     q = kinematics.inverse_kinematics(rel - haa_in_trunk, legs)
     jac = kinematics.foot_jacobian(q, legs)
-    qd = jnp.linalg.solve(jac, rel_velocity[..., None])[..., 0]
+    qd = jax.vmap(linalg.solve)(jac, rel_velocity)  # the native batched solve on a CPU
     return q.reshape(-1), qd.reshape(-1)
 
 
