@@ -12,8 +12,8 @@ import pytest
 from nmpc_jax import linalg
 from nmpc_jax.qp import native
 
-needs_native = pytest.mark.skipif(not native.available(),
-                                  reason=f"native kernels unavailable: {native.unavailable_reason()}")
+needs_native = pytest.mark.skipif(
+    not native.available(), reason=f"native kernels unavailable: {native.unavailable_reason()}")
 
 
 def _system(rng, n, k, batch=()):

@@ -75,7 +75,8 @@ def _cpu_flags() -> str:
 def _build_key(compiler: str) -> str:
     version = subprocess.run([compiler, "--version"], capture_output=True, text=True,
                              check=True).stdout
-    parts = [*(f.read_bytes().decode() for f in (*SOURCES, *HEADERS)), version, " ".join(FLAGS), jax.__version__,
+    sources = [f.read_bytes().decode() for f in (*SOURCES, *HEADERS)]
+    parts = [*sources, version, " ".join(FLAGS), jax.__version__,
              importlib.metadata.version("jaxlib"), platform.machine(), _cpu_flags()]
     return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:20]
 

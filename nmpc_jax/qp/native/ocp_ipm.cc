@@ -18,13 +18,10 @@
 // x0 (nx), warm start x (N+1, nx), u (N, nu), pi (N, nx), lam (N, nc), s (N, nc).
 
 #include <algorithm>
-#include <atomic>
 #include <cmath>
-#include <condition_variable>
 #include <cstdint>
 #include <limits>
 #include <memory>
-#include <mutex>
 #include <vector>
 
 #include "parallel_for.h"
