@@ -233,9 +233,6 @@ struct Solver {
   Prob p;
   // Stacked blocks: H (N, n, n), g (N, n), M (N, nx, n), G (N, nc, n).
   std::vector<T> H, g, M, G;
-  // M^T (N, n, nx) and G^T (N, n, nc): products M z and G z as sums of rows (register
-  // accumulation) rather than one short dot product per output.
-  std::vector<T> MT, GT;
   // First column of G that can be nonzero: nx when C = 0 (no state constraints), else 0; the
   // products with G skip the zero block, exactly.
   int64_t g0 = 0;
@@ -253,7 +250,7 @@ struct Solver {
   void setup(const Prob& prob) {
     p = prob;
     const int64_t N = p.N, nx = p.nx(), nu = p.nu(), nc = p.nc(), n = p.n();
-    H.assign(N * n * n, 0); g.resize(N * n); M.resize(N * nx * n); G.resize(N * nc * n);
+    H.resize(N * n * n); g.resize(N * n); M.resize(N * nx * n); G.resize(N * nc * n);
     for (int64_t k = 0; k < N; ++k) {
       T* Hk = &H[k * n * n];
       for (int64_t i = 0; i < nx; ++i)
@@ -278,14 +275,6 @@ struct Solver {
       }
     }
     g0 = all_zero(p.C, N * nc * nx) ? nx : 0;
-    MT.resize(N * n * nx);
-    GT.resize(N * n * nc);
-    for (int64_t k = 0; k < N; ++k) {
-      for (int64_t i = 0; i < nx; ++i)
-        for (int64_t j = 0; j < n; ++j) MT[(k * n + j) * nx + i] = M[(k * nx + i) * n + j];
-      for (int64_t i = 0; i < nc; ++i)
-        for (int64_t j = 0; j < n; ++j) GT[(k * n + j) * nc + i] = G[(k * nc + i) * n + j];
-    }
     r_dyn.resize(N * nx); r_c.resize(N * nc); grad.resize(N * n); grad_n.resize(nx);
     P.resize((N + 1) * nx * nx); Lf.assign(N * nu * nu, T(0)); Ld.resize(N * nu); Kk.resize(N * nu * (nx + 1));
     pv.resize((N + 1) * nx);
@@ -307,10 +296,10 @@ struct Solver {
       for (int64_t i = 0; i < nu; ++i) z[nx + i] = it.u[k * nu + i];
       T* rd = &r_dyn[k * nx];
       for (int64_t i = 0; i < nx; ++i) rd[i] = p.b[k * nx + i] - it.x[(k + 1) * nx + i];
-      mtv_add(&MT[k * n * nx], z, rd, n, nx);
+      mv(&M[k * nx * n], z, rd, nx, n, true);
       T* rc = &r_c[k * nc];
       for (int64_t i = 0; i < nc; ++i) rc[i] = p.d[k * nc + i] - it.s[k * nc + i];
-      mtv_add(&GT[(k * n + g0) * nc], z + g0, rc, n - g0, nc);
+      mv(&G[k * nc * n] + g0, z + g0, rc, nc, n - g0, true, n);
       // H is symmetric: H z = H^T z.
       T* gr = &grad[k * n];
       std::copy(&g[k * n], &g[k * n] + n, gr);
@@ -399,14 +388,18 @@ struct Solver {
       for (int64_t i = 0; i < nx; ++i) Pb[i] += pn[i];
       for (int64_t i = 0; i < n; ++i) zv[i] = hg[k * n + i];
       mtv_add(Mk, Pb, zv.data(), nx, n);
-      // Z_uu = L L^T (Cholesky of the lower triangle, with the reciprocal diagonal kept); a non-positive
+      // Z_uu = L L^T (Cholesky of the lower triangle, with the reciprocal diagonal kept) and
+      // Y = L^{-1} [Z_ux z_u] (nu x (nx + 1)) in one right-looking pass: once column j of L is
+      // scaled, row j of Y is final, and every later row i takes the rank-1 updates of its L
+      // part and of its Y part (contiguous rows, independent of each other).  A non-positive
       // pivot makes the factor NaN, as jnp.linalg.cholesky does.
       T* Lk = &Lf[k * nu * nu];
       T* dk = &Ld[k * nu];
-      // Right-looking: after column j is scaled, the trailing lower triangle takes the rank-1
-      // update row by row (contiguous, independent rows), with column j gathered once.
-      for (int64_t i = 0; i < nu; ++i)
+      for (int64_t i = 0; i < nu; ++i) {
         std::copy(&Z[(nx + i) * n + nx], &Z[(nx + i) * n + nx] + i + 1, Lk + i * nu);
+        std::copy(&Z[(nx + i) * n], &Z[(nx + i) * n] + nx, &Y[i * w1]);
+        Y[i * w1 + nx] = zv[nx + i];
+      }
       bool pd = true;
       T* col = tmp.data();
       for (int64_t j = 0; j < nu; ++j) {
@@ -414,45 +407,52 @@ struct Solver {
         if (!(a > 0)) { pd = false; break; }
         const T d = std::sqrt(a);
         Lk[j * nu + j] = d;
-        dk[j] = T(1) / d;
-        for (int64_t i = j + 1; i < nu; ++i) col[i] = Lk[i * nu + j] *= dk[j];
+        const T inv = T(1) / d;
+        dk[j] = inv;
+        T* __restrict__ yj = &Y[j * w1];
+#pragma omp simd
+        for (int64_t c = 0; c < w1; ++c) yj[c] *= inv;
+        for (int64_t i = j + 1; i < nu; ++i) col[i] = Lk[i * nu + j] *= inv;
         for (int64_t i = j + 1; i < nu; ++i) {
           const T c = col[i];
           T* __restrict__ row = Lk + i * nu;
 #pragma omp simd
           for (int64_t m = j + 1; m <= i; ++m) row[m] -= c * col[m];
+          T* __restrict__ yi = &Y[i * w1];
+#pragma omp simd
+          for (int64_t m = 0; m < w1; ++m) yi[m] -= c * yj[m];
         }
       }
       if (!pd) {
         std::fill(Lk, Lk + nu * nu, std::numeric_limits<T>::quiet_NaN());
         std::fill(dk, dk + nu, std::numeric_limits<T>::quiet_NaN());
+        std::fill(Y.begin(), Y.begin() + nu * w1, std::numeric_limits<T>::quiet_NaN());
       }
-      // Y = L^{-1} [Z_ux z_u]  (nu x (nx + 1)) by forward substitution, then
-      // [K k] = -L^{-T} Y by backward substitution.
-      T* w0 = U.data();  // scratch: row i of [Z_ux z_u] (U is filled below)
-      for (int64_t i = 0; i < nu; ++i) {
-        std::copy(&Z[(nx + i) * n], &Z[(nx + i) * n] + nx, w0);
-        w0[nx] = zv[nx + i];
-        row_update(&Y[i * w1], w0, Y.data(), w1, Lk + i * nu, 1, 0, i, w1, T(-1), dk[i]);
-      }
+      // [K k] = -L^{-T} Y, right-looking from the last row: row i is final once scaled, and
+      // takes away L_im times itself from every earlier row m (row i of L is contiguous).
       T* Kb = &Kk[k * nu * w1];
-      for (int64_t i = nu - 1; i >= 0; --i)
-        row_update(Kb + i * w1, &Y[i * w1], Kb, w1, Lk + i, nu, i + 1, nu, w1, T(1), -dk[i]);
-      // [P p] = [Z_xx z_x] - Y_x^T Y, P from its lower triangle.
-      for (int64_t i = 0; i < nx; ++i) {
-        std::copy(&Z[i * n], &Z[i * n] + nx, &U[i * w1]);
-        U[i * w1 + nx] = zv[i];
-      }
-      gemm<T, true>(nx, w1, nu, T(-1), Y.data(), w1, Y.data(), w1, U.data(), w1, true);
-      T* Pk = &P[k * nx * nx];
-      T* pk = &pv[k * nx];
-      for (int64_t i = 0; i < nx; ++i) {
-        pk[i] = U[i * w1 + nx];
-        for (int64_t j = 0; j <= i; ++j) {
-          Pk[i * nx + j] = U[i * w1 + j];
-          Pk[j * nx + i] = U[i * w1 + j];
+      for (int64_t i = 0; i < nu * w1; ++i) Kb[i] = -Y[i];
+      for (int64_t i = nu - 1; i >= 0; --i) {
+        T* __restrict__ ki = Kb + i * w1;
+        const T inv = dk[i];
+#pragma omp simd
+        for (int64_t c = 0; c < w1; ++c) ki[c] *= inv;
+        const T* li = Lk + i * nu;
+        for (int64_t m = 0; m < i; ++m) {
+          const T l = li[m];
+          T* __restrict__ km = Kb + m * w1;
+#pragma omp simd
+          for (int64_t c = 0; c < w1; ++c) km[c] -= l * ki[c];
         }
       }
+      // P = Z_xx - Y_x^T Y_x from its lower triangle, p = z_x - Y_x^T y.
+      T* Pk = &P[k * nx * nx];
+      T* pk = &pv[k * nx];
+      for (int64_t i = 0; i < nx; ++i) std::copy(&Z[i * n], &Z[i * n] + nx, Pk + i * nx);
+      gemm<T, true, true>(nx, nx, nu, T(-1), Y.data(), w1, Y.data(), w1, Pk, nx, true);
+      for (int64_t i = 0; i < nx; ++i)
+        for (int64_t j = 0; j < i; ++j) Pk[j * nx + i] = Pk[i * nx + j];
+      row_update(pk, zv.data(), Y.data(), w1, &Y[nx], w1, int64_t(0), nu, nx, T(-1), T(1));
     }
   }
 
@@ -503,10 +503,10 @@ struct Solver {
       for (int64_t i = 0; i < nu; ++i) z[nx + i] = uk[i];
       T* xn = &dx[(k + 1) * nx];
       std::copy(&r_dyn[k * nx], &r_dyn[k * nx] + nx, xn);
-      mtv_add(&MT[k * n * nx], z, xn, n, nx);
+      mv(&M[k * nx * n], z, xn, nx, n, true);
       // ds = G dz + r_c;  dlam = (target - s lam - lam ds) / s
       std::copy(&r_c[k * nc], &r_c[k * nc] + nc, &ds_out[k * nc]);
-      mtv_add(&GT[(k * n + g0) * nc], z + g0, &ds_out[k * nc], n - g0, nc);
+      mv(&G[k * nc * n] + g0, z + g0, &ds_out[k * nc], nc, n - g0, true, n);
       for (int64_t c = 0; c < nc; ++c) {
         const int64_t j = k * nc + c;
         const T dsj = ds_out[j];
