@@ -79,13 +79,22 @@ bool all_zero(const T* __restrict__ a, int64_t n) {
   return zero;
 }
 
-// a - a is 0 for finite a and NaN for inf or NaN: a reduction the compiler vectorises.
+// a - a is 0 for finite a and NaN for inf or NaN: a reduction the compiler vectorises, kept
+// in 16 partial sums (4 vector registers of doubles) so that the additions do not wait on
+// each other.
 template <typename T>
 bool all_finite(const T* __restrict__ a, int64_t n) {
-  T acc = 0;
-#pragma omp simd reduction(+ : acc)
-  for (int64_t i = 0; i < n; ++i) acc += a[i] - a[i];
-  return acc == 0;
+  constexpr int64_t K = 16;
+  T acc[K] = {};
+  int64_t i = 0;
+  for (; i + K <= n; i += K) {
+#pragma omp simd
+    for (int64_t j = 0; j < K; ++j) acc[j] += a[i + j] - a[i + j];
+  }
+  for (; i < n; ++i) acc[0] += a[i] - a[i];
+  T sum = 0;
+  for (int64_t j = 0; j < K; ++j) sum += acc[j];
+  return sum == 0;
 }
 
 template <typename T>
