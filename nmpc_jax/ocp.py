@@ -175,6 +175,41 @@ def stage_residual_weight_parts(weights: Weights, stage: StageData) -> tuple[Arr
             jnp.concatenate([force, weights.rho * weights.robustness]))
 
 
+def stage_gauss_newton(x: Array, u: Array, model: ModelData, weights: Weights,
+                       stage: StageData) -> tuple[Array, Array, Array, Array]:
+    """Gauss-Newton blocks of the stage cost sum_j w_j r_j^2: (Q (12, 12), R (12, 12),
+    q (12,), r (12,)) = (2 J_x^T W J_x, 2 J_u^T W J_u, 2 J_x^T W r, 2 J_u^T W r), S = 0.
+
+    The products use the residual's structure instead of forming J and J^T W J in full: the
+    tracking residuals x - x_ref and u - u_ref have identity Jacobians (their terms are
+    diagonal), the robustness residual K_i^T f_i is linear with Jacobian K_i^T per foot (its
+    terms are the 3 x 3 blocks K_i diag(w_i) K_i^T), and only the mobility residual (2c) is
+    differentiated, by ``jax.jacfwd``.  The same values as the full products (tests), with a
+    12-row instead of a 24-row Gram matrix for Q and none for R.
+    """
+    w_x, w_u = stage_residual_weight_parts(weights, stage)
+    w_track, w_mob = w_x[:NX], w_x[NX:]
+    w_force, w_rob = w_u[:NU], w_u[NU:].reshape(NUM_FEET, 3)
+
+    def mobility(x_):
+        r_ = (hip_to_foot(x_, stage.foot_positions, model.hip_offsets)
+              - stage.hip_to_foot_ref).reshape(-1)
+        return r_, r_
+
+    j_mob, r_mob = jax.jacfwd(mobility, has_aux=True)(x)
+    q_mat = 2.0 * (jnp.diag(w_track) + j_mob.T @ (w_mob[:, None] * j_mob))
+    q_vec = 2.0 * (w_track * (x - stage.x_ref) + j_mob.T @ (w_mob * r_mob))
+    frames = contact_frame(stage.contact_normals)  # (4, 3, 3): K_i
+    forces_contact = jnp.einsum("fji,fj->fi", frames, u.reshape(NUM_FEET, 3))  # K_i^T f_i
+    blocks = jnp.einsum("fai,fi,fbi->fab", frames, w_rob, frames)  # K_i diag(w_i) K_i^T
+    eye = jnp.eye(NUM_FEET, dtype=x.dtype)
+    block_diagonal = (eye[:, None, :, None] * blocks[:, :, None, :]).reshape(NU, NU)
+    r_mat = 2.0 * (jnp.diag(w_force) + block_diagonal)
+    r_vec = 2.0 * (w_force * (u - stage.u_ref)
+                   + jnp.einsum("fai,fi->fa", frames, w_rob * forces_contact).reshape(-1))
+    return q_mat, r_mat, q_vec, r_vec
+
+
 def stage_residual(x: Array, u: Array, model: ModelData, stage: StageData) -> Array:
     """Stacked residual (48,) of one stage (a slice of ``stage_slices``): tracking x, tracking u,
     mobility, robustness."""
@@ -315,6 +350,7 @@ __all__ = [
     "objective",
     "rollout",
     "stage_residual",
+    "stage_gauss_newton",
     "stage_residual_parts",
     "stage_residual_weight_parts",
     "stage_residual_weights",

@@ -2,7 +2,8 @@
 
 "First discretise, then linearise": A_k, B_k are derivatives of the discrete map (6) (implicit
 midpoint by default) by automatic differentiation; the Gauss-Newton Hessian of the least-squares
-cost (2) is H_k = 2 J_k^T W_k J_k with gradient 2 J_k^T W_k r_k (the objective is sum w r^2); the
+cost (2) is H_k = 2 J_k^T W_k J_k with gradient 2 J_k^T W_k r_k (the objective is sum w r^2;
+``ocp.stage_gauss_newton`` forms them from the residual's structure); the
 constraints (7) are linear in the forces, so the QP keeps them exactly.  The QP (20) is written in
 the deviations dx = x - x^L, du = u - u^L from the linearisation point (x^L, u^L).
 
@@ -122,27 +123,12 @@ def linearize(ocp: OCPData, guess: Trajectory, options: RTIOptions = RTIOptions(
     model, weights, stage = ocp_lib.stage_slices(ocp)
 
     def one_stage(x, u, x_next, m, w, s):
-        # Each function returns its value as auxiliary output, so the (implicit) step and the
-        # residual are evaluated once, not once more beside their Jacobians.
-        # The cost is separable (``ocp.stage_residual_parts``): r_x depends on x only, r_u on
-        # u only, so each part is differentiated in its own variable and S = 0.
-        def res_x(x_):
-            r_ = ocp_lib.stage_residual_parts(x_, u, m, s)[0]
-            return r_, r_
-
-        def res_u(u_):
-            r_ = ocp_lib.stage_residual_parts(x, u_, m, s)[1]
-            return r_, r_
-
         x_plus, a_mat, b_mat = ocp_lib.step_jacobians(x, u, m, s, options.integrator,
                                                       options.newton_iterations)
-        jx, r_x = jax.jacfwd(res_x, has_aux=True)(x)
-        ju, r_u = jax.jacfwd(res_u, has_aux=True)(u)
-        w_x, w_u = ocp_lib.stage_residual_weight_parts(w, s)
+        q_mat, r_mat, q_vec, r_vec = ocp_lib.stage_gauss_newton(x, u, m, w, s)
         g_mat, h = ocp_lib.constraint_matrices(s)
         return (
-            2.0 * jx.T @ (w_x[:, None] * jx), jnp.zeros((NU, NX), x.dtype),
-            2.0 * ju.T @ (w_u[:, None] * ju), 2.0 * jx.T @ (w_x * r_x), 2.0 * ju.T @ (w_u * r_u),
+            q_mat, jnp.zeros((NU, NX), x.dtype), r_mat, q_vec, r_vec,
             a_mat, b_mat, x_plus - x_next, g_mat, g_mat @ u + h,
         )
 

@@ -187,3 +187,46 @@ def test_discrete_jacobians_match_finite_differences(method):
     np.testing.assert_allclose(a_exp, a_mat, rtol=0, atol=1e-12)
     np.testing.assert_allclose(b_exp, b_mat, rtol=0, atol=1e-14)
     np.testing.assert_allclose(a_exp, fd_a, rtol=1e-6, atol=1e-8)
+
+
+def test_stage_gauss_newton_equals_the_full_least_squares_products():
+    """``ocp.stage_gauss_newton`` against 2 J^T W J and 2 J^T W r formed from jax.jacfwd of
+    the whole stacked residual (48 rows, both arguments), on random stages: tilted contact
+    normals, mixed contact flags, random weights, off-reference states and forces."""
+    from nmpc_jax import ocp as ocp_lib
+
+    rng = np.random.default_rng(11)
+    n = 6
+    model = ocp_lib.make_model_data(hyq_params(), n)
+    normals = rng.normal([0.0, 0.0, 1.0], 0.3, size=(n, 4, 3))
+    stage = ocp_lib.make_stage_data(
+        jnp.asarray(rng.normal(size=(n + 1, 12))),
+        jnp.asarray(rng.normal([0.0, 0.0, -0.5], 0.3, size=(n, 4, 3))),
+        jnp.asarray(rng.integers(0, 2, size=(n, 4))), model=model,
+        contact_normals=jnp.asarray(normals),
+    )
+    base = ocp_lib.default_weights(n)
+    weights = base._replace(**{
+        name: jnp.asarray(rng.uniform(0.1, 10.0, np.shape(getattr(base, name))))
+        for name in ("state", "force", "mobility", "robustness", "rho")})
+    ocp = ocp_lib.make_ocp(stage, model=model, weights=weights)
+    m, w, s = ocp_lib.stage_slices(ocp)
+    xs = jnp.asarray(np.concatenate([rng.normal(size=(n, 6)), _random_euler(rng)[None].repeat(n, 0),
+                                     rng.normal(size=(n, 3))], axis=1))
+    us = jnp.asarray(rng.normal(0.0, 100.0, size=(n, 12)))
+
+    def reference(x, u, m_, w_, s_):
+        r = ocp_lib.stage_residual(x, u, m_, s_)
+        jx, ju = jax.jacfwd(ocp_lib.stage_residual, argnums=(0, 1))(x, u, m_, s_)
+        wt = ocp_lib.stage_residual_weights(w_, s_)
+        return (2 * jx.T @ (wt[:, None] * jx), 2 * ju.T @ (wt[:, None] * ju),
+                2 * jx.T @ (wt * r), 2 * ju.T @ (wt * r), 2 * ju.T @ (wt[:, None] * jx))
+
+    ours = jax.jit(jax.vmap(ocp_lib.stage_gauss_newton))(xs, us, m, w, s)
+    ref = jax.jit(jax.vmap(reference))(xs, us, m, w, s)
+    for a, b in zip(ours, ref[:4]):
+        scale = float(np.max(np.abs(b)))
+        assert scale > 0
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-13 * scale)
+    # The cost is separable: no cross term S.
+    assert float(np.max(np.abs(ref[4]))) <= 1e-13 * float(np.max(np.abs(ref[0])))
