@@ -285,7 +285,9 @@ struct Solver {
     }
     g0 = all_zero(p.C, N * nc * nx) ? nx : 0;
     r_dyn.resize(N * nx); r_c.resize(N * nc); grad.resize(N * n); grad_n.resize(nx);
-    P.resize((N + 1) * nx * nx); Lf.assign(N * nu * nu, T(0)); Ld.resize(N * nu); Kk.resize(N * nu * (nx + 1));
+    // L's upper triangle is never read (no zero fill).
+    P.resize((N + 1) * nx * nx); Lf.resize(N * nu * nu); Ld.resize(N * nu);
+    Kk.resize(N * nu * (nx + 1));
     pv.resize((N + 1) * nx);
     hg.resize(N * n); dx.resize((N + 1) * nx); du.resize(N * nu);
     ds.resize(N * nc); dlam.resize(N * nc); ds_aff.resize(N * nc); dlam_aff.resize(N * nc);
