@@ -113,28 +113,43 @@ inline void mv(const T* __restrict__ A, const T* __restrict__ v, T* __restrict__
   for (int64_t i = 0; i < m; ++i) y[i] = (accumulate ? y[i] : T(0)) + dot(A + i * lda, v, n);
 }
 
-// x (w) = scale (x0 + sign sum_{l in [l0, l1)} coef[l * cs] rows[l * rs .. + w]): one step of a
-// triangular solve with w right-hand sides, each chunk of W columns kept in registers across l
-// (updating x in memory instead makes each l wait for the previous store).
+// Columns [j0, j0 + CW) of ``row_update``, summed over l in registers.
+template <typename T, int64_t CW>
+inline void row_update_chunk(T* x, const T* x0, const T* __restrict__ rows, int64_t rs,
+                             const T* __restrict__ coef, int64_t cs, int64_t l0, int64_t l1,
+                             int64_t j0, T sign, T scale) {
+  T acc[CW];
+#pragma omp simd
+  for (int64_t j = 0; j < CW; ++j) acc[j] = 0;
+  for (int64_t l = l0; l < l1; ++l) {
+    const T a = coef[l * cs];
+    const T* r = rows + l * rs + j0;
+#pragma omp simd
+    for (int64_t j = 0; j < CW; ++j) acc[j] += a * r[j];
+  }
+#pragma omp simd
+  for (int64_t j = 0; j < CW; ++j) x[j0 + j] = scale * (x0[j0 + j] + sign * acc[j]);
+}
+
+// x (w) = scale (x0 + sign sum_{l in [l0, l1)} coef[l * cs] rows[l * rs .. + w]): a transposed
+// matrix-vector product (``mtv_add``) or one step of a triangular solve.  Up to 3 vector
+// registers of columns are summed in one pass over l, so that the FMA chains of different
+// registers interleave (one pass per register waited on each FMA's latency: 4-6 % of the
+// whole solve); the last columns element by element.  x may be x0; rows must not overlap x.
 template <typename T>
 inline void row_update(T* x, const T* x0, const T* __restrict__ rows,
                        int64_t rs, const T* __restrict__ coef, int64_t cs, int64_t l0, int64_t l1,
                        int64_t w, T sign, T scale) {
   constexpr int64_t W = 32 / sizeof(T);
   int64_t j0 = 0;
-  for (; j0 + W <= w; j0 += W) {
-    T acc[W];
-#pragma omp simd
-    for (int64_t j = 0; j < W; ++j) acc[j] = 0;
-    for (int64_t l = l0; l < l1; ++l) {
-      const T a = coef[l * cs];
-      const T* r = rows + l * rs + j0;
-#pragma omp simd
-      for (int64_t j = 0; j < W; ++j) acc[j] += a * r[j];
-    }
-#pragma omp simd
-    for (int64_t j = 0; j < W; ++j) x[j0 + j] = scale * (x0[j0 + j] + sign * acc[j]);
-  }
+  for (; j0 + 3 * W <= w; j0 += 3 * W)
+    row_update_chunk<T, 3 * W>(x, x0, rows, rs, coef, cs, l0, l1, j0, sign, scale);
+  const int64_t c = (w - j0) / W;  // 0, 1 or 2 more registers
+  if (c == 2)
+    row_update_chunk<T, 2 * W>(x, x0, rows, rs, coef, cs, l0, l1, j0, sign, scale);
+  else if (c == 1)
+    row_update_chunk<T, W>(x, x0, rows, rs, coef, cs, l0, l1, j0, sign, scale);
+  j0 += c * W;
   for (int64_t j = j0; j < w; ++j) {
     T acc = 0;
     for (int64_t l = l0; l < l1; ++l) acc += coef[l * cs] * rows[l * rs + j];
