@@ -269,7 +269,7 @@ struct Solver {
   std::vector<T> P, Lf, Ld, Kk, pv;
   // Work: step gradient (N, n), directions, scratch.
   std::vector<T> hg, dx, du, ds, dlam, ds_aff, dlam_aff, target, w;
-  std::vector<T> PM, Z, zv, Y, U, tmp, Gs;
+  std::vector<T> PM, Z, zv, Y, tmp, Gs;
 
   void setup(const Prob& prob) {
     p = prob;
@@ -308,7 +308,7 @@ struct Solver {
     ds.resize(N * nc); dlam.resize(N * nc); ds_aff.resize(N * nc); dlam_aff.resize(N * nc);
     target.resize(N * nc); w.resize(N * nc);
     PM.resize(nx * n); Z.resize(n * n); zv.resize(n); Y.resize(nu * (nx + 1));
-    U.resize(nx * (nx + 1)); tmp.resize(std::max(n, nx) + 1); Gs.resize(nc * n);
+    tmp.resize(std::max(n, nx) + 1); Gs.resize(nc * n);
   }
 
   // ``ipm._measure``: residuals of ``it``, its costates written into it.pi, and the statistics
