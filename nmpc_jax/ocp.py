@@ -153,16 +153,25 @@ def hip_to_foot(x: Array, foot_positions: Array, hip_offsets: Array) -> Array:
     return (foot_positions - x[0:3]) @ rotation_matrix(x[6:9]) - hip_offsets
 
 
+def _mobility_residual(x: Array, model: ModelData, stage: StageData) -> Array:
+    """C p_hf,i - C p_hf,i^ref of (2c), flattened (12,)."""
+    return (hip_to_foot(x, stage.foot_positions, model.hip_offsets)
+            - stage.hip_to_foot_ref).reshape(-1)
+
+
+def _contact_forces(frames: Array, u: Array) -> Array:
+    """K_i^T f_i of (2d) per foot (4, 3), frames K_i (4, 3, 3)."""
+    return jnp.einsum("fji,fj->fi", frames, u.reshape(NUM_FEET, 3))
+
+
 def stage_residual_parts(x: Array, u: Array, model: ModelData,
                          stage: StageData) -> tuple[Array, Array]:
     """The stage residual split by what it depends on: (r_x (24,), r_u (24,)) with r_x the
     state tracking and the mobility (2c) (functions of x only) and r_u the force tracking and
     the robustness (2d) (functions of u only).  The cost (2) is separable in x and u, so its
     Gauss-Newton Hessian has no cross term (S = 0)."""
-    frames = contact_frame(stage.contact_normals)
-    forces_contact = jnp.einsum("fji,fj->fi", frames, u.reshape(NUM_FEET, 3))
-    mobility = hip_to_foot(x, stage.foot_positions, model.hip_offsets) - stage.hip_to_foot_ref
-    return (jnp.concatenate([x - stage.x_ref, mobility.reshape(-1)]),
+    forces_contact = _contact_forces(contact_frame(stage.contact_normals), u)
+    return (jnp.concatenate([x - stage.x_ref, _mobility_residual(x, model, stage)]),
             jnp.concatenate([u - stage.u_ref, forces_contact.reshape(-1)]))
 
 
@@ -192,15 +201,14 @@ def stage_gauss_newton(x: Array, u: Array, model: ModelData, weights: Weights,
     w_force, w_rob = w_u[:NU], w_u[NU:].reshape(NUM_FEET, 3)
 
     def mobility(x_):
-        r_ = (hip_to_foot(x_, stage.foot_positions, model.hip_offsets)
-              - stage.hip_to_foot_ref).reshape(-1)
+        r_ = _mobility_residual(x_, model, stage)
         return r_, r_
 
     j_mob, r_mob = jax.jacfwd(mobility, has_aux=True)(x)
     q_mat = 2.0 * (jnp.diag(w_track) + j_mob.T @ (w_mob[:, None] * j_mob))
     q_vec = 2.0 * (w_track * (x - stage.x_ref) + j_mob.T @ (w_mob * r_mob))
     frames = contact_frame(stage.contact_normals)  # (4, 3, 3): K_i
-    forces_contact = jnp.einsum("fji,fj->fi", frames, u.reshape(NUM_FEET, 3))  # K_i^T f_i
+    forces_contact = _contact_forces(frames, u)
     blocks = jnp.einsum("fai,fi,fbi->fab", frames, w_rob, frames)  # K_i diag(w_i) K_i^T
     eye = jnp.eye(NUM_FEET, dtype=x.dtype)
     block_diagonal = (eye[:, None, :, None] * blocks[:, :, None, :]).reshape(NU, NU)
