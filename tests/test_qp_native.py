@@ -205,6 +205,48 @@ def test_input_only_newton_matrix():
     assert int(nat.status) == Status.MAX_ITERATIONS and int(nat.stats.iterations) == 20
 
 
+def _block_rows_qp(state_terms: bool) -> OCPQP:
+    """The locomotion stage size with constraint rows that act on few columns, as the friction
+    pyramids do (each band on the 3 inputs of its "foot"): the native kernel's barrier term then
+    takes the rank-1 updates of the nonzero columns only.  Stage 3 keeps dense rows (the product
+    path), one row of stage 1 is all zero, and with ``state_terms`` stages 2 and 6 add state
+    columns to their rows (rows whose nonzero columns span x and u)."""
+    N, nx, nu, nc = LOCOMOTION
+    n_band = nc // 2
+    mask_u = np.zeros((N, n_band, nu))
+    for j in range(n_band):
+        foot = j // 3
+        mask_u[:, j, 3 * foot:3 * foot + 3] = 1.0
+    mask_u[3] = 1.0
+    mask_x = np.zeros((N, n_band, nx))
+    if state_terms:
+        mask_x[2, :, 8:] = 1.0
+        mask_x[6, ::2, :3] = 1.0
+    qp = cq.random_qp(np.random.default_rng(23), N, nx, nu, nc, active=True,
+                      masks=(mask_x, mask_u))
+    C, D, d = (np.array(a) for a in (qp.C, qp.D, qp.d))
+    C[1, 0], D[1, 0], d[1, 0] = 0.0, 0.0, 1.0
+    return _modified(qp, C=C, D=D, d=d)
+
+
+@needs_native
+@pytest.mark.parametrize("state_terms", [False, True], ids=["input-rows", "state-and-input-rows"])
+def test_sparse_constraint_rows(state_terms):
+    """Rows with few nonzero columns (and an all-zero row): native == XLA == the dense
+    reference, with the full Newton matrix and, where C = 0, with ``state_constraints=False``."""
+    qp = _block_rows_qp(state_terms)
+    assert (np.count_nonzero(np.asarray(qp.D)[0], axis=1) <= 3).all()
+    ref = cq.solve_qp_dense(qp)
+    xla, nat = _both(qp, OPTIONS)
+    _assert_same(xla, nat)
+    _assert_matches_reference(qp, nat, ref)
+    assert np.sum(np.asarray(nat.iterate.lam) > 1e-3) >= 3
+    if not state_terms:
+        xla, nat = _both(qp, INPUT_ONLY)
+        _assert_same(xla, nat)
+        _assert_matches_reference(qp, nat, ref)
+
+
 @needs_native
 def test_long_horizon():
     """N = 50 at the locomotion stage size; the reference is the dense KKT solve on the active

@@ -209,7 +209,7 @@ def kkt_residuals(qp: OCPQP, xs, us, pi, lam) -> dict[str, float]:
 
 
 def random_qp(rng: np.random.Generator, N: int, nx: int, nu: int, nc: int, active: bool,
-              dtype=jnp.float64) -> OCPQP:
+              dtype=jnp.float64, masks: tuple | None = None) -> OCPQP:
     """A random feasible, strictly convex OCP QP (OCPQP of jnp arrays of ``dtype``).
 
     A_k = U diag(sigma) V^T with sigma in [0.5, 1] (non-expansive), B_k Gaussian; stage Hessians
@@ -220,6 +220,8 @@ def random_qp(rng: np.random.Generator, N: int, nx: int, nu: int, nc: int, activ
     The bands are placed around z* of the unconstrained optimum: with margins of 1-2 when
     ``active`` is False (no constraint active), and with about 30% of the bands (at least one)
     shifted so that they exclude z* by 0.2-0.5 when True (then some constraints are active).
+    ``masks`` = (mask_x (N, p, nx), mask_u (N, p, nu)) multiplies Gx and Gu (sparse rows); the
+    QP stays feasible where the masked Gu keeps full row rank.
     """
     pairs, odd = divmod(nc, 2)
     if pairs > nu:
@@ -249,6 +251,8 @@ def random_qp(rng: np.random.Generator, N: int, nx: int, nu: int, nc: int, activ
     n_band = pairs + odd
     Gx = 0.5 * rng.normal(size=(N, n_band, nx))
     Gu = rng.normal(size=(N, n_band, nu))
+    if masks is not None:
+        Gx, Gu = Gx * masks[0], Gu * masks[1]
     C = np.zeros((N, nc, nx))
     D = np.zeros((N, nc, nu))
     d = np.zeros((N, nc))

@@ -262,6 +262,9 @@ struct Solver {
   int64_t g0 = 0;
   // First row and column of the barrier term G^T Sigma G (set per solve).
   int64_t barrier_lo = 0;
+  // Nonzero columns [g_lo, g_hi) of each constraint row of G from column g0 on (N, nc); a zero
+  // row has g_lo = g_hi.
+  std::vector<int32_t> g_lo, g_hi;
   // Residuals of the current iterate: r_dyn (N, nx), r_c (N, nc), grad (N, n), grad_n (nx).
   std::vector<T> r_dyn, r_c, grad, grad_n;
   // Riccati factor: P (N+1, nx, nx), the Cholesky factors L (N, nu, nu) of Z_uu with their
@@ -299,6 +302,15 @@ struct Solver {
       }
     }
     g0 = all_zero(p.C, N * nc * nx) ? nx : 0;
+    g_lo.resize(N * nc); g_hi.resize(N * nc);
+    for (int64_t j = 0; j < N * nc; ++j) {
+      const T* row = &G[j * n];
+      int64_t lo = g0, hi = n;
+      while (lo < n && row[lo] == T(0)) ++lo;
+      while (hi > lo && row[hi - 1] == T(0)) --hi;
+      g_lo[j] = static_cast<int32_t>(lo);
+      g_hi[j] = static_cast<int32_t>(hi);
+    }
     r_dyn.resize(N * nx); r_c.resize(N * nc); grad.resize(N * n); grad_n.resize(nx);
     // L's upper triangle is never read (no zero fill).
     P.resize((N + 1) * nx * nx); Lf.resize(N * nu * nu); Ld.resize(N * nu);
@@ -400,13 +412,35 @@ struct Solver {
       std::copy(Hk, Hk + n * n, Z.begin());
       const int64_t lo = barrier_lo, nc = p.nc();
       if (nc && lo < n) {
+        // Each row adds sig_c g_c g_c^T on its nonzero columns only.  Where the rows are
+        // sparse (one foot's friction pyramid acts on that foot's 3 forces) their rank-1
+        // updates are a few multiply-adds each; dense rows go through one product.
+        int64_t sparse_cost = 0;
         for (int64_t c = 0; c < nc; ++c) {
-          const int64_t j = k * nc + c;
-          const T sig = it.lam[j] / it.s[j];
-          for (int64_t a = lo; a < n; ++a) Gs[c * n + a] = sig * G[j * n + a];
+          const int64_t w = g_hi[k * nc + c] - std::max<int64_t>(g_lo[k * nc + c], lo);
+          sparse_cost += w > 0 ? w * (w + 1) : 0;
         }
-        gemm<T, true, true>(n - lo, n - lo, nc, T(1), &G[k * nc * n + lo], n, Gs.data() + lo, n,
-                            &Z[lo * n + lo], n, true);
+        if (4 * sparse_cost <= nc * (n - lo) * (n - lo + 1)) {
+          for (int64_t c = 0; c < nc; ++c) {
+            const int64_t j = k * nc + c;
+            const int64_t a0 = std::max<int64_t>(g_lo[j], lo), a1 = g_hi[j];
+            const T sig = it.lam[j] / it.s[j];
+            const T* __restrict__ gr = &G[j * n];
+            for (int64_t a = a0; a < a1; ++a) {
+              const T f = sig * gr[a];
+              T* __restrict__ zr = &Z[a * n];
+              for (int64_t b = a0; b <= a; ++b) zr[b] += f * gr[b];
+            }
+          }
+        } else {
+          for (int64_t c = 0; c < nc; ++c) {
+            const int64_t j = k * nc + c;
+            const T sig = it.lam[j] / it.s[j];
+            for (int64_t a = lo; a < n; ++a) Gs[c * n + a] = sig * G[j * n + a];
+          }
+          gemm<T, true, true>(n - lo, n - lo, nc, T(1), &G[k * nc * n + lo], n, Gs.data() + lo,
+                              n, &Z[lo * n + lo], n, true);
+        }
       }
       gemm<T, true, true>(n, n, nx, T(1), Mk, n, PM.data(), n, Z.data(), n, true);
       // z = h_k + M_k^T (P b_k + p)
