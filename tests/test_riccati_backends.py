@@ -80,6 +80,36 @@ def test_factorize_forms_the_barrier_hessian(size, split, backend):
     assert _rel(v_b.p, v_s.p) <= 1e-12 and _rel(v_b.k, v_s.k) <= 1e-12
 
 
+@pytest.mark.parametrize("backend", ["sequential", *BACKENDS])
+@pytest.mark.parametrize("split", ["all", "inputs", "other"])
+def test_sweeps_take_loop_operands(split, backend):
+    """The blocks made once per solve by ``operands`` (padded for the fused kernels) give the
+    sweeps' results on the raw arrays exactly: factorisation with each barrier split, second
+    vector pass, forward pass and the costates' affine recursion."""
+    lq = {"sequential": riccati, **BACKENDS}[backend]
+    qp, H, h, M = _lq((7, 4, 2, 4), 7)
+    N, nx, nu, nc = 7, 4, 2, 4
+    lo = {"all": 0, "inputs": nx, "other": 1}[split]
+    rng = np.random.default_rng(13)
+    G = jnp.asarray(rng.standard_normal((N, nc, nx + nu - lo)))
+    sigma = jnp.asarray(rng.uniform(0.1, 10.0, (N, nc)))
+    Phi = jnp.swapaxes(qp.A[1:], -1, -2)
+    phi = jnp.asarray(rng.standard_normal((N - 1, nx)))
+
+    def sweeps(H_, M_, G_, Phi_):
+        f, v = lq.factorize(H_, h, qp.Q[-1], qp.q[-1], M_, qp.b,
+                            barrier=riccati.Barrier(G_, sigma))
+        w = lq.solve_vector(f, 2.0 * h, qp.q[-1], M_, qp.b)
+        xs, us = lq.forward(f, w, M_, qp.b, qp.x0)
+        return f.P, f.L_inv, f.K, v.p, v.k, w.p, w.k, xs, us, lq.affine_backward(
+            Phi_, phi, qp.x0[:nx])
+
+    raw = jax.jit(sweeps)(H, M, G, Phi)
+    hoisted = jax.jit(lambda *a: sweeps(*lq.operands(*a)))(H, M, G, Phi)
+    for a, b in zip(hoisted, raw):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_affine_backward_equals_loop(backend):
     rng = np.random.default_rng(3)

@@ -152,7 +152,7 @@ def _stage_z(it: QPIterate) -> Array:
 
 
 def _costates(qp: OCPQP, grad_x: Array, lam: Array, x_n: Array, unroll: int,
-              lq=riccati) -> Array:
+              lq=riccati, Phi=None) -> Array:
     """Dynamics multipliers (N, nx) that satisfy the state rows of stationarity exactly:
     pi_{N-1} = Q_N x_N + q_N,  pi_{k-1} = (H z + g)_x,k - C_k^T lam_k + A_k^T pi_k.
 
@@ -163,8 +163,10 @@ def _costates(qp: OCPQP, grad_x: Array, lam: Array, x_n: Array, unroll: int,
     g_x = grad_x - _mtv(qp.C, lam)
     pi_last = qp.Q[-1] @ x_n + qp.q[-1]
     # pi_{k-1} = A_k^T pi_k + g_k, by the backend's affine recursion (a scan, an associative
-    # scan or one kernel).
-    pis = lq.affine_backward(jnp.swapaxes(qp.A[1:], -1, -2), g_x[1:], pi_last, unroll)
+    # scan or one kernel); Phi = A_{1:}^T, as the backend's ``operands`` made it, or here.
+    if Phi is None:
+        Phi = jnp.swapaxes(qp.A[1:], -1, -2)
+    pis = lq.affine_backward(Phi, g_x[1:], pi_last, unroll)
     return jnp.concatenate([pis, pi_last[None]], axis=0)
 
 
@@ -178,14 +180,14 @@ class _Measure(NamedTuple):
     grad_n: Array
 
 
-def _measure(qp: OCPQP, st: _Stacked, it: QPIterate, unroll: int, lq=riccati):
+def _measure(qp: OCPQP, st: _Stacked, it: QPIterate, unroll: int, lq=riccati, Phi=None):
     z = _stage_z(it)
     nx = qp.x0.shape[0]
     r_dyn = _mv(st.M, z) + qp.b - it.x[1:]
     r_c = _mv(st.G, z) + qp.d - it.s
     grad = _mv(st.H, z) + st.g
     grad_n = qp.Q[-1] @ it.x[-1] + qp.q[-1]
-    pi = _costates(qp, grad[:, :nx], it.lam, it.x[-1], unroll, lq)
+    pi = _costates(qp, grad[:, :nx], it.lam, it.x[-1], unroll, lq, Phi)
     stat_u = grad[:, nx:] + _mtv(qp.B, pi) - _mtv(qp.D, it.lam)
     return it._replace(pi=pi), _Measure(r_dyn, r_c, grad, grad_n), jnp.max(jnp.abs(stat_u))
 
@@ -303,6 +305,10 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
     nc_total = qp.d.size
     mu_scale = jnp.maximum(primal_scale, dual_scale)
     st = _stack(qp)
+    # The blocks fixed over the iterations, in the backend's form, made here once (outside the
+    # while loop; the fused GPU kernels take them padded).
+    ops = lq.operands(st.H, st.M, st.G if options.state_constraints else qp.D,
+                      jnp.swapaxes(qp.A[1:], -1, -2))
 
     data_ok = _all_finite(qp) & (
         _all_finite(warm_start) if warm_start is not None else jnp.asarray(True)
@@ -311,7 +317,7 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
     init = jax.tree.map(lambda a: jnp.where(data_ok, a, jnp.zeros_like(a)), init)
 
     def measure(it: QPIterate):
-        it, res, stationarity = _measure(qp, st, it, unroll, lq)
+        it, res, stationarity = _measure(qp, st, it, unroll, lq, ops.Phi)
         primal = jnp.max(jnp.abs(res.r_dyn))
         if nc_total:
             primal = jnp.maximum(primal, jnp.max(jnp.abs(res.r_c)))
@@ -346,9 +352,9 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
         vec = first_vector
         if vec is None:
             vec = lq.solve_vector(
-                factor, step_gradient(it, res, target), res.grad_n, st.M, res.r_dyn, unroll
+                factor, step_gradient(it, res, target), res.grad_n, ops.M, res.r_dyn, unroll
             )
-        dx, du = lq.forward(factor, vec, st.M, res.r_dyn, jnp.zeros_like(qp.x0), unroll)
+        dx, du = lq.forward(factor, vec, ops.M, res.r_dyn, jnp.zeros_like(qp.x0), unroll)
         dz = jnp.concatenate([dx[:-1], du], axis=-1)
         ds, dlam = slack_step(it, dz, res, target)
         return dx, du, ds, dlam
@@ -357,14 +363,14 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
         it, k, status, stats, res = carry
         # H~ = H + G^T Sigma G (on the inputs' block D^T Sigma D without state constraints),
         # formed by the backend's factorisation.
-        barrier = riccati.Barrier(st.G if options.state_constraints else qp.D, it.lam / it.s)
+        barrier = riccati.Barrier(ops.G, it.lam / it.s)
         mu = jnp.sum(it.s * it.lam) / max(nc_total, 1)
 
         # Predictor (affine scaling, target s lam = 0); the factorisation is fused with its
         # vector pass.
         zero = jnp.zeros_like(it.s)
         factor, vec = lq.factorize(
-            st.H, step_gradient(it, res, zero), qp.Q[-1], res.grad_n, st.M, res.r_dyn, unroll,
+            ops.H, step_gradient(it, res, zero), qp.Q[-1], res.grad_n, ops.M, res.r_dyn, unroll,
             barrier=barrier,
         )
         _, _, ds_aff, dlam_aff = direction(factor, it, res, zero, vec)

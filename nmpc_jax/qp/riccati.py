@@ -59,6 +59,23 @@ class Barrier(NamedTuple):
     sigma: Array
 
 
+class LoopOperands(NamedTuple):
+    """A QP solve's stage blocks that stay fixed over its iterations, in the form the sweeps
+    take (``operands``): H (N, n, n), M (N, nx, n), the barrier rows G (N, nc, n - lo) and the
+    costate recursion's Phi = A_{1:}^T (N - 1, nx, nx)."""
+
+    H: Array
+    M: Array
+    G: Array
+    Phi: Array
+
+
+def operands(H: Array, M: Array, G: Array, Phi: Array) -> LoopOperands:
+    """The sweeps' forms of a solve's fixed blocks, made once before its iteration loop: here the
+    arrays themselves (``riccati_pallas`` pads them once instead of in every sweep)."""
+    return LoopOperands(H, M, G, Phi)
+
+
 def with_barrier(H: Array, barrier: Barrier | None) -> Array:
     """H~ = H + G^T diag(sigma) G on the block of ``barrier``'s columns (H for None)."""
     if barrier is None:

@@ -25,13 +25,13 @@ slow, but the same arithmetic, which is what the tests on CPUs check against ``q
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
-from nmpc_jax.qp.riccati import Barrier, with_barrier
+from nmpc_jax.qp.riccati import Barrier, LoopOperands, with_barrier
 from nmpc_jax.types import Array
 
 # Warps per program: one robot's 16 x 16 blocks fill one warp (8 entries a thread); on an H200
@@ -57,6 +57,22 @@ class PaddedVector(NamedTuple):
     k: Array
     p_pad: Array
     k_pad: Array
+
+
+class Padded(NamedTuple):
+    """A block that is fixed over a solve's iterations (``operands``) and its padded form (an
+    array, or a tuple of arrays for the barrier rows), so the sweeps pad it once, not per call."""
+
+    array: Array
+    padded: Any
+
+
+def _array(a):
+    return a.array if isinstance(a, Padded) else a
+
+
+def _or_pad(a, pad):
+    return a.padded if isinstance(a, Padded) else pad(a)
 
 
 def _padded(n: int) -> int:
@@ -269,25 +285,59 @@ def _sizes(M: Array) -> tuple[int, int, int, int]:
     return nx, nu, _padded(nx), _padded(nu)
 
 
-def _pad_dynamics(M: Array, b: Array, nx: int, nx_p: int, nu_p: int):
-    return _pad_axis(_pad_z(M, -1, nx, nx_p, nu_p), -2, nx_p), _pad_axis(b, -1, nx_p)
+def _pad_M(M: Array, nx: int, nx_p: int, nu_p: int) -> Array:
+    return _pad_axis(_pad_z(M, -1, nx, nx_p, nu_p), -2, nx_p)
+
+
+def _pad_H(H: Array, nx: int, nx_p: int, nu_p: int) -> Array:
+    return _pad_z(_pad_z(H, -1, nx, nx_p, nu_p), -2, nx, nx_p, nu_p)
+
+
+def _pad_square(a: Array) -> Array:
+    n_p = _padded(a.shape[-1])
+    return _pad_axis(_pad_axis(a, -1, n_p), -2, n_p)
+
+
+def _barrier_mode(G: Array, nx: int, n: int) -> str | None:
+    """The kernel's barrier mode for rows G of the columns lo...n - 1: "inputs" (lo = nx), "all"
+    (lo = 0), None for any other split (then formed before the kernel)."""
+    return {nx: "inputs", 0: "all"}.get(n - G.shape[-1])
+
+
+def _barrier_blocks(G: Array, nx: int, nx_p: int, nu_p: int, n: int) -> tuple:
+    """The padded blocks of the barrier rows G for ``_barrier_mode``: (G_u,) or (G_x, G_u)."""
+    mode = _barrier_mode(G, nx, n)
+    nc_p = _padded(G.shape[-2])
+
+    def block(a, size):
+        return _pad_axis(_pad_axis(a, -1, size), -2, nc_p)
+
+    if mode == "inputs":
+        return (block(G, nu_p),)
+    if mode == "all":
+        return block(G[..., :nx], nx_p), block(G[..., nx:], nu_p)
+    return ()
 
 
 def _padded_barrier(barrier: Barrier, nx: int, nx_p: int, nu_p: int, n: int):
     """(kernel mode, padded G blocks and sigma) for the columns ``barrier`` covers: the inputs'
     block (lo = nx) or all (lo = 0); (None, ()) for any other split."""
-    lo = n - barrier.G.shape[-1]
-    if lo not in (0, nx):
+    G = _array(barrier.G)
+    mode = _barrier_mode(G, nx, n)
+    if mode is None:
         return None, ()
-    nc_p = _padded(barrier.G.shape[-2])
-    sigma = _pad_axis(barrier.sigma, -1, nc_p)
+    blocks = _or_pad(barrier.G, lambda a: _barrier_blocks(a, nx, nx_p, nu_p, n))
+    return mode, (*blocks, _pad_axis(barrier.sigma, -1, _padded(G.shape[-2])))
 
-    def block(G, size):
-        return _pad_axis(_pad_axis(G, -1, size), -2, nc_p)
 
-    if lo == nx:
-        return "inputs", (block(barrier.G, nu_p), sigma)
-    return "all", (block(barrier.G[..., :nx], nx_p), block(barrier.G[..., nx:], nu_p), sigma)
+def operands(H: Array, M: Array, G: Array, Phi: Array) -> LoopOperands:
+    """``riccati.operands``: the fixed blocks with their padded forms, made once per solve (the
+    sweeps of an IPM iteration then pad only its vectors)."""
+    nx, _, nx_p, nu_p = _sizes(M)
+    return LoopOperands(
+        H=Padded(H, _pad_H(H, nx, nx_p, nu_p)), M=Padded(M, _pad_M(M, nx, nx_p, nu_p)),
+        G=Padded(G, _barrier_blocks(G, nx, nx_p, nu_p, H.shape[-1])),
+        Phi=Padded(Phi, _pad_square(Phi)))
 
 
 def factorize(
@@ -297,18 +347,19 @@ def factorize(
     """``riccati.factorize`` as one kernel (``unroll`` is accepted and unused); the barrier term
     is formed inside the kernel (for the IPM's two column splits, else before it)."""
     del unroll
-    N = H.shape[0]
-    nx, nu, nx_p, nu_p = _sizes(M)
-    dt = H.dtype
+    N = _array(H).shape[0]
+    nx, nu, nx_p, nu_p = _sizes(_array(M))
+    dt = h.dtype
     mode, G_blocks = (None, ()) if barrier is None else _padded_barrier(
-        barrier, nx, nx_p, nu_p, H.shape[-1])
+        barrier, nx, nx_p, nu_p, _array(H).shape[-1])
     if barrier is not None and mode is None:
-        H = with_barrier(H, barrier)
-    H_p = _pad_z(_pad_z(H, -1, nx, nx_p, nu_p), -2, nx, nx_p, nu_p)
+        H = with_barrier(_array(H), barrier._replace(G=_array(barrier.G)))
+    H_p = _or_pad(H, lambda a: _pad_H(a, nx, nx_p, nu_p))
     h_p = _pad_z(h, -1, nx, nx_p, nu_p)
     QN_p = _pad_axis(_pad_axis(Q_N, -1, nx_p), -2, nx_p)
     qN_p = _pad_axis(q_N, -1, nx_p)
-    M_p, b_p = _pad_dynamics(M, b, nx, nx_p, nu_p)
+    M_p = _or_pad(M, lambda a: _pad_M(a, nx, nx_p, nu_p))
+    b_p = _pad_axis(b, -1, nx_p)
     shapes = (
         jax.ShapeDtypeStruct((N + 1, nx_p, nx_p), dt), jax.ShapeDtypeStruct((N, nu_p, nu_p), dt),
         jax.ShapeDtypeStruct((N, nu_p, nx_p), dt), jax.ShapeDtypeStruct((N + 1, nx_p), dt),
@@ -324,8 +375,9 @@ def _vector_sweep(kernel, M: Array, b: Array, padded_inputs):
     """``kernel`` (M, b, *padded_inputs(nx, nx_p, nu_p)) with outputs (N + 1, nx) and (N, nu):
     (first, second) unpadded, then padded."""
     N = b.shape[0]
-    nx, nu, nx_p, nu_p = _sizes(M)
-    M_p, b_p = _pad_dynamics(M, b, nx, nx_p, nu_p)
+    nx, nu, nx_p, nu_p = _sizes(_array(M))
+    M_p = _or_pad(M, lambda a: _pad_M(a, nx, nx_p, nu_p))
+    b_p = _pad_axis(b, -1, nx_p)
     shapes = (jax.ShapeDtypeStruct((N + 1, nx_p), b.dtype),
               jax.ShapeDtypeStruct((N, nu_p), b.dtype))
     first, second = _call(kernel, shapes, M_p, b_p, *padded_inputs(nx, nx_p, nu_p), N=N,
@@ -359,7 +411,7 @@ def affine_backward(Phi: Array, phi: Array, v_end: Array, unroll: int = 1) -> Ar
     del unroll
     N, n = phi.shape
     n_p = _padded(n)
-    Phi_p = _pad_axis(_pad_axis(Phi, -1, n_p), -2, n_p)
+    Phi_p = _or_pad(Phi, _pad_square)
     out = _call(_affine_backward_kernel, jax.ShapeDtypeStruct((N, n_p), phi.dtype), Phi_p,
                 _pad_axis(phi, -1, n_p), _pad_axis(v_end, -1, n_p), N=N)
     return out[:, :n]

@@ -43,7 +43,8 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import cho_solve
 
-from nmpc_jax.qp.riccati import Barrier, RiccatiFactor, RiccatiVector, stage_factor, with_barrier
+from nmpc_jax.qp.riccati import (Barrier, RiccatiFactor, RiccatiVector, operands, stage_factor,
+                                 with_barrier)
 from nmpc_jax.types import Array
 
 
@@ -176,3 +177,7 @@ def forward(
     xs = jnp.concatenate([x0[None], xs], axis=0)
     us = jnp.einsum("kij,kj->ki", factor.K, xs[:-1]) + vector.k
     return xs, us
+
+
+__all__ = ["affine_backward", "affine_forward", "cost_to_go", "factorize", "forward", "operands",
+           "solve_vector"]
