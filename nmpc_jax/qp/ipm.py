@@ -151,6 +151,28 @@ def _stage_z(it: QPIterate) -> Array:
     return jnp.concatenate([it.x[:-1], it.u], axis=-1)
 
 
+# The iterations' matrix-vector products go by the QP's own blocks (Q, S, R and C, D), not by the
+# stacked H and G: the same sums, but a block that is zero in the program (the RTI's S and C,
+# which ``rti.linearize`` builds as zeros) drops out of the compiled products instead of being
+# read from memory in every iteration (a GPU batch's IPM is bound by those reads).
+
+
+def _rows(qp: OCPQP, x: Array, u: Array) -> Array:
+    """C_k x_k + D_k u_k  (N, nc)."""
+    return _mv(qp.C, x) + _mv(qp.D, u)
+
+
+def _rows_t(qp: OCPQP, w: Array) -> Array:
+    """[C_k D_k]^T w_k  (N, n)."""
+    return jnp.concatenate([_mtv(qp.C, w), _mtv(qp.D, w)], axis=-1)
+
+
+def _hessian_z(qp: OCPQP, x: Array, u: Array) -> Array:
+    """H_k z_k = (Q_k x_k + S_k^T u_k, S_k x_k + R_k u_k)  (N, n)."""
+    return jnp.concatenate([_mv(qp.Q[:-1], x) + _mtv(qp.S, u), _mv(qp.S, x) + _mv(qp.R, u)],
+                           axis=-1)
+
+
 def _costates(qp: OCPQP, grad_x: Array, lam: Array, x_n: Array, unroll: int,
               lq=riccati, Phi=None) -> Array:
     """Dynamics multipliers (N, nx) that satisfy the state rows of stationarity exactly:
@@ -184,8 +206,8 @@ def _measure(qp: OCPQP, st: _Stacked, it: QPIterate, unroll: int, lq=riccati, Ph
     z = _stage_z(it)
     nx = qp.x0.shape[0]
     r_dyn = _mv(st.M, z) + qp.b - it.x[1:]
-    r_c = _mv(st.G, z) + qp.d - it.s
-    grad = _mv(st.H, z) + st.g
+    r_c = _rows(qp, it.x[:-1], it.u) + qp.d - it.s
+    grad = _hessian_z(qp, it.x[:-1], it.u) + st.g
     grad_n = qp.Q[-1] @ it.x[-1] + qp.q[-1]
     pi = _costates(qp, grad[:, :nx], it.lam, it.x[-1], unroll, lq, Phi)
     stat_u = grad[:, nx:] + _mtv(qp.B, pi) - _mtv(qp.D, it.lam)
@@ -340,10 +362,10 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
     def step_gradient(it, res: _Measure, target):
         """Gradient of the condensed LQ step for the complementarity target s lam = target."""
         w = (it.lam * res.r_c - target) / it.s
-        return res.grad + _mtv(st.G, w)
+        return res.grad + _rows_t(qp, w)
 
-    def slack_step(it, dz, res: _Measure, target):
-        ds = _mv(st.G, dz) + res.r_c
+    def slack_step(it, dx, du, res: _Measure, target):
+        ds = _rows(qp, dx, du) + res.r_c
         # lam ds + s dlam = target - s lam
         dlam = (target - it.s * it.lam - it.lam * ds) / it.s
         return ds, dlam
@@ -355,8 +377,7 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
                 factor, step_gradient(it, res, target), res.grad_n, ops.M, res.r_dyn, unroll
             )
         dx, du = lq.forward(factor, vec, ops.M, res.r_dyn, jnp.zeros_like(qp.x0), unroll)
-        dz = jnp.concatenate([dx[:-1], du], axis=-1)
-        ds, dlam = slack_step(it, dz, res, target)
+        ds, dlam = slack_step(it, dx[:-1], du, res, target)
         return dx, du, ds, dlam
 
     def body(carry):
