@@ -37,10 +37,10 @@ def srbd_dynamics(
         rot = rotation_matrix(euler)
         # (3a): m v_dot = m g + sum delta_i f_i.
         v_dot = jnp.sum(forces, axis=0) / params.mass + params.gravity
-        # (3b) in the CoM frame: I w_dot + w x I w = sum delta_i C p_cf,i x C f_i.
-        lever_body = (foot_positions - p) @ rot
-        forces_body = forces @ rot
-        torque = jnp.sum(jnp.cross(lever_body, forces_body), axis=0)
+        # (3b) in the CoM frame: I w_dot + w x I w = sum delta_i C p_cf,i x C f_i, which is
+        # C (sum delta_i p_cf,i x f_i): a rotation commutes with the cross product, so the
+        # world-frame torque is rotated once instead of the 8 levers and forces.
+        torque = jnp.sum(jnp.cross(foot_positions - p, forces), axis=0) @ rot
         inertia_omega = params.inertia @ omega
         omega_dot = inverse_3x3(params.inertia) @ (torque - jnp.cross(omega, inertia_omega))
         euler_dot = euler_rates_from_body_omega(euler, omega)
