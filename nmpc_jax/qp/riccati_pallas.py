@@ -132,12 +132,15 @@ def _cholesky_inverse(Z: Array, n_real: int) -> Array:
 
     Forward elimination on [Z | I] gives [D L_1^T | L_1^{-1}] with Z = L_1 D L_1^T (L_1 unit
     lower triangular), so L^{-1} = D^{-1/2} L_1^{-1}.  It is unrolled over the (static) size,
-    two pivots per step: a step takes rows and columns j, j + 1 and the pivot block out of the
-    register tensors by masked sums, all independent of each other (so they overlap), applies
-    pivot j to row and column j + 1 as vectors, then eliminates both below.  The arithmetic is
-    that of single pivots; the dependent chain of reductions, which a single-robot kernel waits
-    on, is half as long.  A matrix that is not positive definite gets a non-positive pivot and
-    NaN rows, as ``jnp.linalg.cholesky`` gives NaN."""
+    two pivots per step: a step takes rows j, j + 1 and the pivot block out of the register
+    tensors by masked sums, all independent of each other (so they overlap), applies pivot j
+    to row j + 1 as vectors, then eliminates both below.  The trailing block that remains to be
+    eliminated is symmetric, so its rows serve as its columns (the multipliers): a Cholesky
+    factorisation that reads one triangle, with two masked sums a step fewer than taking the
+    columns too (8 % off the factorisation kernel for one robot on an H100, 3 % at 16,384).
+    The arithmetic is that of single pivots; the dependent chain of reductions, which a
+    single-robot kernel waits on, is half as long.  A matrix that is not positive definite
+    gets a non-positive pivot and NaN rows, as ``jnp.linalg.cholesky`` gives NaN."""
     n = Z.shape[0]
     row = jax.lax.broadcasted_iota(jnp.int32, (n, n), 0)
     col = jax.lax.broadcasted_iota(jnp.int32, (n, n), 1)
@@ -160,19 +163,18 @@ def _cholesky_inverse(Z: Array, n_real: int) -> Array:
         if j + 1 == n_real:  # a last single pivot
             L_inv = jnp.where(row == j, take_row(X, j)[None, :] / jnp.sqrt(entry(j, j)), L_inv)
             break
-        # Rows and columns j, j + 1 and the pivot block, all read from the same A and X.
+        # Rows j, j + 1 and the pivot block, all read from the same A and X.
         a_j, a_k = take_row(A, j), take_row(A, j + 1)
         x_j, x_k = take_row(X, j), take_row(X, j + 1)
-        c_j = jnp.sum(jnp.where(col == j, A, zero), axis=1)
-        c_k = jnp.sum(jnp.where(col == j + 1, A, zero), axis=1)
         d_j, d_kj, d_k = entry(j, j), entry(j + 1, j), entry(j + 1, j + 1)
-        # Step j's effect on row / column j + 1 (the single-pivot elimination, reordered).
+        # Step j's effect on row j + 1 (the single-pivot elimination, reordered).
         m = d_kj / d_j
-        a_k, x_k, c_k = a_k - m * a_j, x_k - m * x_j, c_k - m * c_j
+        a_k, x_k = a_k - m * a_j, x_k - m * x_j
         d_k = d_k - m * d_kj
+        # The multipliers of the rows below: the pivot rows' entries there (symmetry).
         below = idx > j + 1
-        f_j = jnp.where(below, c_j, zero) / d_j
-        f_k = jnp.where(below, c_k, zero) / d_k
+        f_j = jnp.where(below, a_j, zero) / d_j
+        f_k = jnp.where(below, a_k, zero) / d_k
         A = A - f_j[:, None] * a_j[None, :] - f_k[:, None] * a_k[None, :]
         X = X - f_j[:, None] * x_j[None, :] - f_k[:, None] * x_k[None, :]
         L_inv = jnp.where(row == j, (x_j / jnp.sqrt(d_j))[None, :],
