@@ -55,9 +55,10 @@ def implicit_midpoint(
 
     Simplified (chord) Newton: the Jacobian I - dt/2 g_x is formed and inverted once
     (``linalg.inv``), at the explicit-Euler guess, and reused by every step; each step is one
-    evaluation of g and one matrix-vector product.  The contraction factor is ||F_z(z0)^{-1} (F_z(z*) - F_z(z0))|| = O(dt^3 |g_xx| |g|):
-    measured on random SRBD states at T_s = 0.04 s the residual after 2, 3, 4, 5 steps is
-    3e-8, 4e-10, 3e-14, 3e-16, so ``newton_iterations`` = 4 (static) reaches float64 round-off.
+    evaluation of g and one matrix-vector product.  The contraction factor is
+    ||F_z(z0)^{-1} (F_z(z*) - F_z(z0))|| = O(dt^3 |g_xx| |g|): measured on random SRBD states
+    at T_s = 0.04 s the residual after 2, 3, 4, 5 steps is 3e-8, 4e-10, 3e-14, 3e-16, so
+    ``newton_iterations`` = 4 (static) reaches float64 round-off.
     """
     z = x + dt * g(x, u, *args)
     residual = lambda z_: _midpoint_residual(g, z_, x, u, args, dt)  # noqa: E731
