@@ -24,10 +24,12 @@ def _solver_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--qp-max-iterations", type=int, default=None)
     g.add_argument("--qp-tolerance", type=float, default=None)
     g.add_argument("--unroll", type=int, default=None)
-    g.add_argument("--riccati", choices=("auto", "sequential", "parallel", "pallas"), default=None,
+    g.add_argument("--riccati", default=None,
+                   choices=("auto", "sequential", "parallel", "pallas", "pallas_parallel"),
                    help="LQ sweeps of the IPM: auto (pallas on a GPU, sequential elsewhere), "
-                        "sequential scans, associative (parallel-in-time) scans, or one fused "
-                        "GPU kernel per sweep (pallas)")
+                        "sequential scans, associative (parallel-in-time) scans, one fused "
+                        "GPU kernel per sweep (pallas), or pallas with the factorisation as a "
+                        "parallel-in-time scan of GPU kernels (pallas_parallel: one robot)")
     g.add_argument("--kernel", choices=("auto", "xla", "native"), default=None,
                    help="IPM implementation: auto (native C++ kernel on a CPU, XLA on a GPU), "
                         "xla (XLA operations everywhere) or native (CPU only)")

@@ -157,7 +157,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--kernel", choices=("auto", "xla", "native"), default="auto",
                         help="IPMOptions.kernel (xla: XLA's IPM, whose kernels the profile lists; "
                              "auto / native on a CPU: the native IPM, one ffi_call per step)")
-    parser.add_argument("--riccati", choices=("auto", "sequential", "parallel", "pallas"),
+    parser.add_argument("--riccati", choices=("auto", "sequential", "parallel", "pallas",
+                                                      "pallas_parallel"),
                         default="auto",
                         help="IPMOptions.riccati: sequential scans, associative scans or fused "
                              "kernels")

@@ -17,12 +17,13 @@ import pytest
 
 from nmpc_jax.qp import IPMOptions, riccati, solve_qp
 from nmpc_jax.qp import riccati_pallas as rl
+from nmpc_jax.qp import riccati_pallas_parallel as rlp
 from nmpc_jax.qp import riccati_parallel as rp
 from nmpc_jax.types import Status
 from references import casadi_qp as cq
 from test_qp import _rel
 
-BACKENDS = {"parallel": rp, "pallas": rl}
+BACKENDS = {"parallel": rp, "pallas": rl, "pallas_parallel": rlp}
 SIZES = [(1, 2, 1, 2), (7, 4, 2, 4), (5, 17, 3, 2), (50, 12, 12, 24)]
 IDS = ["N%d-nx%d-nu%d-nc%d" % s for s in SIZES]
 
@@ -184,10 +185,12 @@ def test_pallas_padding_sizes():
     assert [rl._padded(n) for n in (1, 12, 16, 17, 33)] == [16, 16, 16, 32, 64]
 
 
-def test_pallas_batch_keeps_each_problem_and_flags_an_indefinite_one():
-    """vmap gives the kernels a grid axis, one program per problem: each problem's factors equal
-    its own unbatched sweep, and a problem whose reduced input Hessian is indefinite gets NaN
-    factors (the IPM's failure flag) without changing the others."""
+@pytest.mark.parametrize("backend", ["pallas", "pallas_parallel"])
+def test_pallas_batch_keeps_each_problem_and_flags_an_indefinite_one(backend):
+    """vmap gives the kernels a grid axis, one program per problem (times the stages, for the
+    parallel kernels): each problem's factors equal its own unbatched sweep, and a problem whose
+    reduced input Hessian is indefinite gets NaN factors (the IPM's failure flag) without
+    changing the others."""
     probs = [_lq((6, 5, 3, 4), seed) for seed in (21, 22, 23)]
     H = jnp.stack([p[1] for p in probs])
     H = H.at[1, 2, 6, 6].set(-50.0)  # stage 2 of problem 1: R_00 very negative
@@ -196,7 +199,7 @@ def test_pallas_batch_keeps_each_problem_and_flags_an_indefinite_one():
     Q_N = jnp.stack([p[0].Q[-1] for p in probs])
     q_N = jnp.stack([p[0].q[-1] for p in probs])
     b = jnp.stack([p[0].b for p in probs])
-    batched, _ = jax.vmap(rl.factorize)(H, h, Q_N, q_N, M, b)
+    batched, _ = jax.vmap(BACKENDS[backend].factorize)(H, h, Q_N, q_N, M, b)
     for i in range(3):
         seq, _ = riccati.factorize(H[i], h[i], Q_N[i], q_N[i], M[i], b[i])
         if i == 1:

@@ -113,7 +113,7 @@ def test_shift_moves_the_plan_by_one_stage(base):
     np.testing.assert_array_equal(shifted.qp_iterate.lam[:-1], new_state.qp_iterate.lam[1:])
 
 
-@pytest.mark.parametrize("riccati", ["sequential", "parallel", "pallas"])
+@pytest.mark.parametrize("riccati", ["sequential", "parallel", "pallas", "pallas_parallel"])
 def test_float32_rti_stays_close_to_float64(base, riccati):
     """float32 RTI on each Riccati backend (qp.riccati / riccati_parallel / riccati_pallas) vs
     float64."""

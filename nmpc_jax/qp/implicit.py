@@ -69,7 +69,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nmpc_jax.qp import riccati, riccati_pallas, riccati_parallel
+from nmpc_jax.qp import riccati, riccati_pallas, riccati_pallas_parallel, riccati_parallel
 from nmpc_jax.qp.types import OCPQP, QPIterate, QPSolution
 from nmpc_jax.types import Array, Status
 
@@ -126,7 +126,8 @@ def _kkt_matvec(p: _KKTPoint, y):
 
 # The LQ sweeps by IPMOptions.riccati: same signatures (factorize, solve_vector, forward,
 # affine_backward).
-LQ_BACKENDS = {"sequential": riccati, "parallel": riccati_parallel, "pallas": riccati_pallas}
+LQ_BACKENDS = {"sequential": riccati, "parallel": riccati_parallel, "pallas": riccati_pallas,
+               "pallas_parallel": riccati_pallas_parallel}
 
 
 def resolve_backend(name: str) -> str:

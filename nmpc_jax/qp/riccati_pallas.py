@@ -97,16 +97,17 @@ def _on_gpu() -> bool:
     return jax.default_backend() == "gpu"
 
 
-def _call(kernel, out_shapes, *args, **static):
+def _call(kernel, out_shapes, *args, grid=(), **static):
     """``pallas_call`` of ``kernel`` (with the static keyword arguments) on the GPU's Triton
-    backend, or interpreted elsewhere."""
+    backend, or interpreted elsewhere; ``grid``: programs that run side by side (each sees the
+    whole arrays and reads its index with ``pl.program_id``)."""
     body = functools.partial(kernel, **static)
     if _on_gpu():
         from jax.experimental.pallas import triton as pl_triton
 
-        return pl.pallas_call(body, out_shape=out_shapes,
+        return pl.pallas_call(body, out_shape=out_shapes, grid=grid,
                               compiler_params=pl_triton.CompilerParams(num_warps=NUM_WARPS))(*args)
-    return pl.pallas_call(body, out_shape=out_shapes, interpret=True)(*args)
+    return pl.pallas_call(body, out_shape=out_shapes, grid=grid, interpret=True)(*args)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -187,10 +188,52 @@ def _cholesky_inverse(Z: Array, n_real: int) -> Array:
 # ----------------------------------------------------------------------------------------------
 
 
+def _stage_blocks(s, H_ref, h_ref, M_ref, b_ref, G_refs, nx_p, barrier):
+    """Stage s's blocks Q, S, R (with the barrier term added in registers), q, r, A, B, b."""
+    Q, S, R = H_ref[s, :nx_p, :nx_p], H_ref[s, nx_p:, :nx_p], H_ref[s, nx_p:, nx_p:]
+    if barrier is not None:
+        sigma = G_refs[-1][s]
+        G_u = G_refs[-2][s]
+        G_u_s = G_u * sigma[:, None]
+        R = R + _mm(G_u_s.T, G_u)
+        if barrier == "all":
+            G_x = G_refs[0][s]
+            Q = Q + _mm((G_x * sigma[:, None]).T, G_x)
+            S = S + _mm(G_u_s.T, G_x)
+    q, r = h_ref[s, :nx_p], h_ref[s, nx_p:]
+    A, B, b = M_ref[s, :, :nx_p], M_ref[s, :, nx_p:], b_ref[s]
+    return Q, S, R, q, r, A, B, b
+
+
+def _stage_factor(blocks, P, p, nu):
+    """One stage of the factorisation from the cost-to-go (P, p) of the next: (P, p, L_inv, K,
+    k) of this stage (``qp.riccati.stage_factor``)."""
+    Q, S, R, q, r, A, B, b = blocks
+    PA, PB = _mm(P, A), _mm(P, B)
+    Z_xx = Q + _mm(A.T, PA)
+    Z_ux = S + _mm(B.T, PA)
+    Z_uu = R + _mm(B.T, PB)
+    Pb = _mv(P, b) + p
+    z_x, z_u = q + _mtv(A, Pb), r + _mtv(B, Pb)
+    L_inv = _cholesky_inverse(Z_uu, nu)
+    Y, y = _mm(L_inv, Z_ux), _mv(L_inv, z_u)
+    # [P p] = [Z_xx z_x] - Y^T [Y y] (a Schur complement in Gram form, as qp.riccati).
+    P_new = Z_xx - _mm(Y.T, Y)
+    P_new = 0.5 * (P_new + P_new.T)
+    p_new = z_x - _mtv(Y, y)
+    return P_new, p_new, L_inv, -_mm(L_inv.T, Y), -_mtv(L_inv, y)
+
+
+def _factor_inputs(barrier):
+    """The number of input refs of a factorisation kernel for ``barrier`` (H, h, Q_N, q_N, M,
+    b and the barrier's blocks)."""
+    return 6 + {None: 0, "inputs": 2, "all": 3}[barrier]
+
+
 def _factorize_kernel(*refs, N, nx_p, nu, barrier):
     """``barrier``: None, "inputs" (refs G_u, sigma: H~ = H + D^T Sigma D on the inputs' block)
     or "all" (refs G_x, G_u, sigma: H~ = H + G^T Sigma G), formed per stage in registers."""
-    n_in = 6 + {None: 0, "inputs": 2, "all": 3}[barrier]
+    n_in = _factor_inputs(barrier)
     (H_ref, h_ref, QN_ref, qN_ref, M_ref, b_ref, *G_refs), outs = refs[:n_in], refs[n_in:]
     P_ref, Li_ref, K_ref, p_ref, k_ref = outs
     P_N, p_N = QN_ref[...], qN_ref[...]
@@ -198,37 +241,14 @@ def _factorize_kernel(*refs, N, nx_p, nu, barrier):
     p_ref[N] = p_N
 
     def body(i, carry):
-        P, p = carry
         s = N - 1 - i
-        Q, S, R = H_ref[s, :nx_p, :nx_p], H_ref[s, nx_p:, :nx_p], H_ref[s, nx_p:, nx_p:]
-        if barrier is not None:
-            sigma = G_refs[-1][s]
-            G_u = G_refs[-2][s]
-            G_u_s = G_u * sigma[:, None]
-            R = R + _mm(G_u_s.T, G_u)
-            if barrier == "all":
-                G_x = G_refs[0][s]
-                Q = Q + _mm((G_x * sigma[:, None]).T, G_x)
-                S = S + _mm(G_u_s.T, G_x)
-        q, r = h_ref[s, :nx_p], h_ref[s, nx_p:]
-        A, B, b = M_ref[s, :, :nx_p], M_ref[s, :, nx_p:], b_ref[s]
-        PA, PB = _mm(P, A), _mm(P, B)
-        Z_xx = Q + _mm(A.T, PA)
-        Z_ux = S + _mm(B.T, PA)
-        Z_uu = R + _mm(B.T, PB)
-        Pb = _mv(P, b) + p
-        z_x, z_u = q + _mtv(A, Pb), r + _mtv(B, Pb)
-        L_inv = _cholesky_inverse(Z_uu, nu)
-        Y, y = _mm(L_inv, Z_ux), _mv(L_inv, z_u)
-        # [P p] = [Z_xx z_x] - Y^T [Y y] (a Schur complement in Gram form, as qp.riccati).
-        P_new = Z_xx - _mm(Y.T, Y)
-        P_new = 0.5 * (P_new + P_new.T)
-        p_new = z_x - _mtv(Y, y)
+        blocks = _stage_blocks(s, H_ref, h_ref, M_ref, b_ref, G_refs, nx_p, barrier)
+        P_new, p_new, L_inv, K, k = _stage_factor(blocks, *carry, nu)
         P_ref[s] = P_new
         p_ref[s] = p_new
         Li_ref[s] = L_inv
-        K_ref[s] = -_mm(L_inv.T, Y)
-        k_ref[s] = -_mtv(L_inv, y)
+        K_ref[s] = K
+        k_ref[s] = k
         return P_new, p_new
 
     jax.lax.fori_loop(0, N, body, (P_N, p_N))
@@ -342,16 +362,11 @@ def operands(H: Array, M: Array, G: Array, Phi: Array) -> LoopOperands:
         Phi=Padded(Phi, _pad_square(Phi)))
 
 
-def factorize(
-    H: Array, h: Array, Q_N: Array, q_N: Array, M: Array, b: Array, unroll: int = 1,
-    barrier: Barrier | None = None,
-) -> tuple[PaddedFactor, PaddedVector]:
-    """``riccati.factorize`` as one kernel (``unroll`` is accepted and unused); the barrier term
-    is formed inside the kernel (for the IPM's two column splits, else before it)."""
-    del unroll
+def _factor_operands(H, h, Q_N, q_N, M, b, barrier):
+    """The padded inputs of a factorisation kernel, its barrier mode and the sizes
+    (N, nx, nu, nx_p, nu_p)."""
     N = _array(H).shape[0]
     nx, nu, nx_p, nu_p = _sizes(_array(M))
-    dt = h.dtype
     mode, G_blocks = (None, ()) if barrier is None else _padded_barrier(
         barrier, nx, nx_p, nu_p, _array(H).shape[-1])
     if barrier is not None and mode is None:
@@ -362,15 +377,35 @@ def factorize(
     qN_p = _pad_axis(q_N, -1, nx_p)
     M_p = _or_pad(M, lambda a: _pad_M(a, nx, nx_p, nu_p))
     b_p = _pad_axis(b, -1, nx_p)
-    shapes = (
+    return (H_p, h_p, QN_p, qN_p, M_p, b_p, *G_blocks), mode, (N, nx, nu, nx_p, nu_p)
+
+
+def _factor_shapes(N: int, nx_p: int, nu_p: int, dt) -> tuple:
+    """Output shapes of a factorisation: P, L_inv, K, p, k (padded)."""
+    return (
         jax.ShapeDtypeStruct((N + 1, nx_p, nx_p), dt), jax.ShapeDtypeStruct((N, nu_p, nu_p), dt),
         jax.ShapeDtypeStruct((N, nu_p, nx_p), dt), jax.ShapeDtypeStruct((N + 1, nx_p), dt),
         jax.ShapeDtypeStruct((N, nu_p), dt),
     )
-    P, L_inv, K, p, k = _call(_factorize_kernel, shapes, H_p, h_p, QN_p, qN_p, M_p, b_p,
-                              *G_blocks, N=N, nx_p=nx_p, nu=nu, barrier=mode)
+
+
+def _factor_outputs(P, L_inv, K, p, k, nx: int, nu: int):
+    """(PaddedFactor, PaddedVector) of a factorisation kernel's padded outputs."""
     factor = PaddedFactor(P[:, :nx, :nx], L_inv[:, :nu, :nu], K[:, :nu, :nx], P, L_inv, K)
     return factor, PaddedVector(p[:, :nx], k[:, :nu], p, k)
+
+
+def factorize(
+    H: Array, h: Array, Q_N: Array, q_N: Array, M: Array, b: Array, unroll: int = 1,
+    barrier: Barrier | None = None,
+) -> tuple[PaddedFactor, PaddedVector]:
+    """``riccati.factorize`` as one kernel (``unroll`` is accepted and unused); the barrier term
+    is formed inside the kernel (for the IPM's two column splits, else before it)."""
+    del unroll
+    args, mode, (N, nx, nu, nx_p, nu_p) = _factor_operands(H, h, Q_N, q_N, M, b, barrier)
+    outs = _call(_factorize_kernel, _factor_shapes(N, nx_p, nu_p, h.dtype), *args, N=N,
+                 nx_p=nx_p, nu=nu, barrier=mode)
+    return _factor_outputs(*outs, nx, nu)
 
 
 def _vector_sweep(kernel, M: Array, b: Array, padded_inputs):
