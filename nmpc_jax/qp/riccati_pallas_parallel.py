@@ -72,7 +72,7 @@ def _solve(T: Array, rhs: tuple, n_real: int) -> tuple:
     R = list(rhs)
     for j in range(n_real):
         a_col = jnp.sum(jnp.where(col == j, A, zero), axis=1)
-        cand = jnp.where(unused, jnp.abs(a_col), -one)
+        cand = jnp.where(unused, jnp.abs(a_col), -1.0)
         best = jnp.max(cand)
         r = jnp.min(jnp.where(cand == best, idx, jnp.asarray(n, dt)))
         is_r = idx == r
