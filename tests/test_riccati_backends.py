@@ -57,9 +57,20 @@ def test_sweeps_equal_sequential(size, backend):
     assert _rel(xs_p, xs_s) <= 1e-12 and _rel(us_p, us_s) <= 1e-12
 
 
-@pytest.mark.parametrize("backend", ["sequential", *BACKENDS])
-@pytest.mark.parametrize("split", ["all", "inputs", "other"])
-@pytest.mark.parametrize("size", [(7, 4, 2, 4), (5, 17, 3, 2)], ids=["nx4-nu2", "nx17-nu3"])
+def _split_cases(sizes):
+    """(size, split, backend) cases; the parallel kernels (interpreted, the slowest to compile
+    here, and forming the barrier with the code of the sequential ones) in the default run on
+    the first size's IPM splits only, the rest under -m slow."""
+    for i, size in enumerate(sizes):
+        for split in ("all", "inputs", "other"):
+            for backend in ("sequential", *BACKENDS):
+                slow = backend == "pallas_parallel" and (i > 0 or split == "other")
+                yield pytest.param(size, split, backend, id=f"{'x'.join(map(str, size))}-"
+                                   f"{split}-{backend}",
+                                   marks=[pytest.mark.slow] if slow else [])
+
+
+@pytest.mark.parametrize("size,split,backend", list(_split_cases([(7, 4, 2, 4), (5, 17, 3, 2)])))
 def test_factorize_forms_the_barrier_hessian(size, split, backend):
     """factorize(H, ..., barrier) is the factorisation of H + G^T diag(sigma) G on the barrier's
     columns (formed here in NumPy): all of z, the inputs' block (the IPM's two cases, which the
@@ -81,15 +92,14 @@ def test_factorize_forms_the_barrier_hessian(size, split, backend):
     assert _rel(v_b.p, v_s.p) <= 1e-12 and _rel(v_b.k, v_s.k) <= 1e-12
 
 
-@pytest.mark.parametrize("backend", ["sequential", *BACKENDS])
-@pytest.mark.parametrize("split", ["all", "inputs", "other"])
-def test_sweeps_take_loop_operands(split, backend):
+@pytest.mark.parametrize("size,split,backend", list(_split_cases([(7, 4, 2, 4)])))
+def test_sweeps_take_loop_operands(size, split, backend):
     """The blocks made once per solve by ``operands`` (padded for the fused kernels) give the
     sweeps' results on the raw arrays exactly: factorisation with each barrier split, second
     vector pass, forward pass and the costates' affine recursion."""
     lq = {"sequential": riccati, **BACKENDS}[backend]
-    qp, H, h, M = _lq((7, 4, 2, 4), 7)
-    N, nx, nu, nc = 7, 4, 2, 4
+    qp, H, h, M = _lq(size, 7)
+    N, nx, nu, nc = size
     lo = {"all": 0, "inputs": nx, "other": 1}[split]
     rng = np.random.default_rng(13)
     G = jnp.asarray(rng.standard_normal((N, nc, nx + nu - lo)))
