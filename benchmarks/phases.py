@@ -12,12 +12,15 @@ jitted call gives the dispatch cost.
 
     python -m benchmarks.phases --N 50 --dtype float64 --repeats 300      # JSON on stdout
     python -m benchmarks.phases --profile 20 --kernel xla   # also: the RTI step's kernels by kind
+    python -m benchmarks.phases --profile 10 --summarize TRACE.json.gz   # a saved trace's kernels
 
 ``--profile K`` traces K RTI steps with JAX's profiler (XLA's CPU runtime then emits one trace
 event per kernel) and sums the kernels' durations by kind (the instruction name without its
 numeric suffix: ``dot_general``, ``cholesky``, ``dynamic-slice_bitcast_fusion``, ...): calls
 and microseconds per step, and each kind's share of the kernel total.  Tracing slows every
-kernel, so the shares, not the absolute times, are the figures to read.
+kernel, so the shares, not the absolute times, are the figures to read.  On a GPU the kernels
+are the device's events, and the idle time between them (``launch_gaps_us_per_step``) is the
+part of a step that no kernel fills; ``--trace FILE`` keeps the trace.
 
 Medians and minima over ``repeats`` calls, in microseconds; "per_stage" divides a sweep by N.
 """
@@ -44,7 +47,7 @@ def _times(fn, *args, repeats: int) -> dict:
 
 
 def run(N: int, dtype: str, repeats: int, warm_ticks: int = 10, solver=None,
-        profile_steps: int = 0) -> dict:
+        profile_steps: int = 0, trace_file: str | None = None) -> dict:
     """The figures of the module docstring; ``solver``: a ``common.SolverConfig`` (default:
     nmpc_jax's options); ``profile_steps`` > 0 adds ``kernel_profile`` of the RTI step."""
     import jax
@@ -95,7 +98,8 @@ def run(N: int, dtype: str, repeats: int, warm_ticks: int = 10, solver=None,
             t["per_stage_median_us"] = t["median_us"] / N
         out["ipm_pieces"][name] = t
     if profile_steps:
-        out["kernel_profile"] = kernel_profile(phases["rti_step"][0], profile_steps)
+        out["kernel_profile"] = kernel_profile(phases["rti_step"][0], profile_steps,
+                                               trace_file=trace_file)
     p = out["ipm_pieces"]
     # One IPM iteration makes one factorisation (which forms the barrier Hessian), one more
     # vector pass, two forward passes and one measurement (qp.ipm._solve_qp's loop body).
@@ -105,12 +109,12 @@ def run(N: int, dtype: str, repeats: int, warm_ticks: int = 10, solver=None,
     return out
 
 
-def kernel_profile(fn, steps: int, top: int = 25) -> dict:
-    """Kernel time of ``fn()`` by kind over ``steps`` traced calls (module docstring)."""
-    import collections
+def kernel_profile(fn, steps: int, top: int = 25, trace_file: str | None = None) -> dict:
+    """Kernel time of ``fn()`` by kind over ``steps`` traced calls (module docstring);
+    ``trace_file``: also keep the profiler's trace (``.trace.json.gz``) there."""
     import glob
     import gzip
-    import re
+    import shutil
     import tempfile
 
     import jax
@@ -124,25 +128,52 @@ def kernel_profile(fn, steps: int, top: int = 25) -> dict:
         files = glob.glob(os.path.join(tmp, "**", "*.trace.json.gz"), recursive=True)
         if not files:
             raise RuntimeError("the profiler wrote no trace")
+        if trace_file:
+            shutil.copy(files[0], trace_file)
         with gzip.open(files[0]) as f:
             events = json.load(f)["traceEvents"]
+    return summarize_trace(events, steps, top)
+
+
+def summarize_trace(events: list, steps: int, top: int = 25) -> dict:
+    """Kernels by kind (the name without its numeric suffix) in a profiler trace of ``steps``
+    calls.  Where the trace has a GPU (a process named ``/device:GPU:...``), its events are the
+    kernels, and ``launch_gaps_us_per_step`` sums the idle time between consecutive kernels
+    (gaps under 1 ms: within a call, not between calls); on a CPU, the host's events that are
+    instructions of the compiled program."""
+    import collections
+    import re
+
+    names = {e["pid"]: e["args"]["name"] for e in events
+             if e.get("ph") == "M" and e.get("name") == "process_name"}
+    gpus = {pid for pid, name in names.items() if name.startswith("/device:GPU")}
     # Host-side events (Python frames, the executor, while loops that contain kernels) are
     # not kernels; a kernel is an instruction of the compiled program.
     skip = re.compile(r"^(\$|ThunkExecutor|PjitFunction|CommonPjRt|ParseArguments|end: |while$)")
-    time_us, calls = collections.Counter(), collections.Counter()
+    kernels = []
     for e in events:
-        if e.get("ph") != "X":
+        if e.get("ph") != "X" or (gpus and e["pid"] not in gpus):
             continue
-        kind = re.sub(r"\.\d+$", "", e["name"])
-        if skip.match(kind):
+        kind = re.sub(r"[._]\d+$", "", e["name"])
+        if not gpus and skip.match(kind):
             continue
-        time_us[kind] += e["dur"]
+        kernels.append((e["ts"], e["dur"], kind))
+    time_us, calls = collections.Counter(), collections.Counter()
+    for _, dur, kind in kernels:
+        time_us[kind] += dur
         calls[kind] += 1
     total = sum(time_us.values())
     kinds = [{"kind": k, "calls_per_step": calls[k] / steps, "us_per_step": t / steps,
-              "share": t / total if total else 0.0} for k, t in time_us.most_common(top)]
-    return {"steps": steps, "kernel_us_per_step_traced": total / steps,
-            "kernel_calls_per_step": sum(calls.values()) / steps, "kinds": kinds}
+              "us_per_call": t / calls[k], "share": t / total if total else 0.0}
+             for k, t in time_us.most_common(top)]
+    out = {"steps": steps, "device": "gpu" if gpus else "cpu",
+           "kernel_us_per_step_traced": total / steps,
+           "kernel_calls_per_step": sum(calls.values()) / steps, "kinds": kinds}
+    if gpus:
+        kernels.sort()
+        gaps = [b[0] - (a[0] + a[1]) for a, b in zip(kernels, kernels[1:])]
+        out["launch_gaps_us_per_step"] = sum(g for g in gaps if 0 < g < 1000) / steps
+    return out
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -153,7 +184,11 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--device", choices=("cpu", "gpu"), default=None)
     parser.add_argument("--json", default=None, help="also write the figures to this file")
     parser.add_argument("--profile", type=int, default=0, metavar="STEPS",
-                        help="also trace this many RTI steps and sum kernel time by kind (CPU)")
+                        help="also trace this many RTI steps and sum kernel time by kind")
+    parser.add_argument("--trace", default=None, metavar="FILE",
+                        help="with --profile: keep the profiler's trace (.trace.json.gz) here")
+    parser.add_argument("--summarize", default=None, metavar="TRACE",
+                        help="only summarize this saved trace of --profile STEPS calls (JSON)")
     parser.add_argument("--kernel", choices=("auto", "xla", "native"), default="auto",
                         help="IPMOptions.kernel (xla: XLA's IPM, whose kernels the profile lists; "
                              "auto / native on a CPU: the native IPM, one ffi_call per step)")
@@ -165,6 +200,19 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     if args.N < 2 or args.repeats < 1:
         parser.error("--N must be >= 2 and --repeats >= 1")
+    if args.summarize:
+        import gzip
+
+        if args.profile < 1:
+            parser.error("--summarize needs --profile STEPS, the number of calls traced")
+        with gzip.open(args.summarize) as f:
+            out = summarize_trace(json.load(f)["traceEvents"], args.profile)
+        text = json.dumps(out, indent=2)
+        if args.json:
+            with open(args.json, "w") as f:
+                f.write(text)
+        print(text)
+        return out
     if args.device:
         os.environ["JAX_PLATFORMS"] = "cuda" if args.device == "gpu" else "cpu"
     if args.profile:
@@ -178,7 +226,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     solver = common.SolverConfig(kernel=args.kernel, riccati=args.riccati)
     out = run(args.N, args.dtype, args.repeats, solver=solver,
-              profile_steps=args.profile)
+              profile_steps=args.profile, trace_file=args.trace)
     text = json.dumps(out, indent=2)
     if args.json:
         with open(args.json, "w") as f:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -22,6 +23,7 @@ from nmpc_jax.qp import native
 from nmpc_jax.types import Trajectory
 
 N = 10
+RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
 SOLVER = common.SolverConfig(qp_max_iterations=50, qp_tolerance=1e-10)
 TIGHT_HPIPM = (("res_g_max", 1e-10), ("res_b_max", 1e-10), ("res_d_max", 1e-10),
                ("res_m_max", 1e-10), ("iter_max", 50))
@@ -215,3 +217,26 @@ def test_phases_kernel_profile(tmp_path):
     assert "cholesky" in kinds and kinds["cholesky"]["calls_per_step"] >= N
     assert prof["kernel_calls_per_step"] > 10 * N
     assert abs(sum(k["share"] for k in prof["kinds"]) - 1.0) < 0.5
+
+
+def test_trace_summary_of_a_gpu_run():
+    """``phases.summarize_trace`` on a committed H100 trace of 10 single-robot RTI steps with
+    ``riccati="pallas_parallel"`` (6 IPM iterations each): the device's events are the kernels,
+    and the parallel sweeps' kernel counts follow from N = 50: per factorisation one elements
+    kernel, ceil(log2 51) = 6 combination levels and one gains kernel; 6 levels for each affine
+    scan (two forward passes, one vector pass and one costate recursion per iteration, and the
+    costates of the initial point)."""
+    import gzip
+
+    path = RESULTS / "gpu-h100-2026-12-22-s16-trace-pallas-parallel.json.gz"
+    with gzip.open(path) as f:
+        prof = phases.summarize_trace(json.load(f)["traceEvents"], steps=10, top=200)
+    calls = {k["kind"]: k["calls_per_step"] for k in prof["kinds"]}
+    assert prof["device"] == "gpu"
+    iterations = calls["_gains_kernel"]
+    assert iterations == calls["_elements_kernel"] == 6
+    assert calls["_combine_kernel"] == 6 * iterations
+    affine = sum(c for k, c in calls.items() if k.startswith("_affine_level_kernel"))
+    assert affine == 6 * (4 * iterations + 1)
+    assert 0 < prof["launch_gaps_us_per_step"] < 10 * prof["kernel_us_per_step_traced"]
+    assert sum(k["calls_per_step"] for k in prof["kinds"]) == prof["kernel_calls_per_step"]
