@@ -56,12 +56,15 @@ class IPMOptions:
                             where JAX's default backend is a GPU, "sequential" elsewhere.
                             "sequential" (``qp.riccati``: scans of depth N, least work; CPUs),
                             "parallel" (``qp.riccati_parallel``: associative scans of depth
-                            ~2 log2 N at several times the work, for one robot on a GPU in XLA
-                            operations) or "pallas" (``qp.riccati_pallas``: each sweep one fused
-                            GPU kernel, sequential over the stages in registers, the fastest on
-                            a GPU for one robot and for batches; interpreted, slowly, off a GPU;
-                            its padded blocks take ~1.35x the sequential backend's memory).
-                            Same result to round-off.
+                            ~2 log2 N at several times the work, in XLA operations), "pallas"
+                            (``qp.riccati_pallas``: each sweep one fused GPU kernel, sequential
+                            over the stages in registers, the fastest on a GPU for batches;
+                            interpreted, slowly, off a GPU; its padded blocks take ~1.35x the
+                            sequential backend's memory) or "pallas_parallel"
+                            (``qp.riccati_pallas_parallel``: the sweeps as parallel-in-time
+                            scans of GPU kernels, each level's stages in programs side by side;
+                            the fastest for one robot on a GPU, 0.78-0.87x "pallas"'s RTI step,
+                            and N log2 N work, so not for batches).  Same result to round-off.
     state_constraints:      False when the rows do not involve the states (C = 0, as in the RTI's
                             QP (21), whose constraints act on the forces only): the barrier term
                             G^T Sigma G of the Newton matrix is then formed on the input block
