@@ -232,3 +232,26 @@ def test_auto_backend_is_pallas_on_gpus_and_sequential_elsewhere(monkeypatch):
     monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
     assert implicit.resolve_backend("auto") == "sequential"
     assert implicit.resolve_backend("parallel") == "parallel"
+
+
+@pytest.mark.parametrize("backend", ["pallas", "pallas_parallel"])
+def test_pallas_kernels_lower_to_triton_for_a_gpu(backend, monkeypatch):
+    """The IPM on the fused kernels lowers for a CUDA GPU on this CPU (JAX's Triton lowering runs
+    without a GPU; what would fail there, an operation Triton's lowering lacks, fails here), one
+    Triton call per kernel launch site: per iteration one factorisation, one vector pass, two
+    forward passes, and the costates of the two measurements (initial point and loop).  The
+    parallel kernels at N = 8: the factorisation's elements, 4 combination levels over its 9
+    elements and the gains; for each forward and vector pass an init kernel, 4 levels over the
+    8 stages and a final kernel; 3 levels over the costates' 7."""
+    monkeypatch.setattr(rl, "_on_gpu", lambda: True)
+    qp, *_ = _lq((8, 12, 12, 24), 11)
+    qp = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), qp)
+    options = IPMOptions(riccati=backend, kernel="xla")
+    lowered = jax.jit(lambda q: solve_qp(q, options=options)).trace(qp).lower(
+        lowering_platforms=("cuda",))
+    calls = lowered.as_text().count("__gpu$xla.gpu.triton")
+    if backend == "pallas":
+        assert calls == 1 + 1 + 2 + 2
+    else:
+        factorize, forward, vector, costates = 1 + 4 + 1, 1 + 4 + 1, 1 + 4 + 1, 3
+        assert calls == factorize + 2 * forward + vector + 2 * costates
