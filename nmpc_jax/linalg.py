@@ -6,8 +6,13 @@ a 12-trip ``while`` loop that turns its pivots into a permutation, and the trian
 For one robot's 50 stages that is about 0.3 ms of the 0.9 ms linearisation on one core, where
 the arithmetic takes microseconds.  On a CPU ``solve`` therefore runs the native kernel
 (``qp/native/dense_solve.cc``: Gaussian elimination with LAPACK's partial-pivoting rule, one FFI
-call for the whole batch) and elsewhere XLA's solve.  Where the native kernels cannot be built
-(``qp.native.available()``), XLA's solve runs on CPUs too.
+call for the whole batch).  On a GPU, XLA's solve is cuSOLVER's batched getrf and two cuBLAS
+triangular solves with their pointer arrays and pivot conversion: about ten small kernels per
+solve with the host in between (about 0.35 ms of a single-robot RTI step on an H100, in a trace
+of session 16).  There ``solve`` is one Pallas kernel instead, one program per system:
+Gauss-Jordan elimination with the same partial-pivoting rule on the matrix in registers
+(``qp.riccati_pallas._gauss_jordan``).  Where the native kernels cannot be built
+(``qp.native.available()``), XLA's solve runs on CPUs.
 
 ``solve`` is differentiable in both arguments, forward and reverse mode, and vmappable: it is a
 ``jax.lax.custom_linear_solve``, as ``jnp.linalg.solve`` is, so its derivatives are solves with
@@ -20,7 +25,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from nmpc_jax.qp import native
+from nmpc_jax.qp import native, riccati_pallas
 from nmpc_jax.types import Array
 
 
@@ -28,8 +33,35 @@ def _xla_solve(a: Array, b: Array) -> Array:
     return jnp.linalg.solve(a, b)
 
 
+def _solve_kernel(a_ref, b_ref, x_ref, *, n):
+    """x = a^{-1} b for one padded system: a's padded block made the identity in registers."""
+    a = a_ref[...]
+    size = a.shape[0]
+    row = jax.lax.broadcasted_iota(jnp.int32, (size, size), 0)
+    col = jax.lax.broadcasted_iota(jnp.int32, (size, size), 1)
+    a = a + jnp.where((row == col) & (row >= n), 1.0, 0.0).astype(a.dtype)
+    x_ref[...] = riccati_pallas._gauss_jordan(a, (b_ref[...],), n)[0]
+
+
+def _pallas_solve(a: Array, b: Array) -> Array:
+    """a^{-1} b as one Pallas kernel (interpreted off a GPU); sizes padded to the kernels'."""
+    rp = riccati_pallas
+    n, k = b.shape
+    n_p, k_p = rp._padded(n), rp._padded(k)
+    a_p = rp._pad_axis(rp._pad_axis(a, -1, n_p), -2, n_p)
+    b_p = rp._pad_axis(rp._pad_axis(b, -1, k_p), -2, n_p)
+    x = rp._call(_solve_kernel, jax.ShapeDtypeStruct((n_p, k_p), b.dtype), a_p, b_p, n=n)
+    return x[:n, :k]
+
+
+def _use_pallas() -> bool:
+    return jax.default_backend() == "gpu"
+
+
 def _solve_matrix(a: Array, b: Array) -> Array:
     """a^{-1} b for one square a (n, n) and b (n, k), by the platform's kernel."""
+    if _use_pallas():
+        return _pallas_solve(a, b)
     if jax.default_backend() != "cpu" or not native.available():
         return _xla_solve(a, b)
     return jax.lax.platform_dependent(a, b, cpu=native.dense_solve, default=_xla_solve)

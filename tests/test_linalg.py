@@ -1,6 +1,7 @@
-"""``nmpc_jax.linalg.solve`` (the native batched dense solve on CPUs, XLA's elsewhere) against
-NumPy's LAPACK solve, in float64 on random systems, and its derivatives against finite
-differences."""
+"""``nmpc_jax.linalg.solve`` (the native batched dense solve on CPUs, the Pallas kernel on GPUs,
+XLA's elsewhere) against NumPy's LAPACK solve, in float64 on random systems, and its derivatives
+against finite differences.  The tests marked with the ``path`` fixture run twice: on this
+machine's path, and on the GPU's Pallas kernel (interpreted here)."""
 
 from __future__ import annotations
 
@@ -10,10 +11,17 @@ import numpy as np
 import pytest
 
 from nmpc_jax import linalg
-from nmpc_jax.qp import native
+from nmpc_jax.qp import native, riccati_pallas
 
 needs_native = pytest.mark.skipif(
     not native.available(), reason=f"native kernels unavailable: {native.unavailable_reason()}")
+
+
+@pytest.fixture(params=["default", "pallas"])
+def path(request, monkeypatch):
+    if request.param == "pallas":
+        monkeypatch.setattr(linalg, "_use_pallas", lambda: True)
+    return request.param
 
 
 def _system(rng, n, k, batch=()):
@@ -27,7 +35,7 @@ SIZES = [(12, 1), (12, 12), (12, 24), (1, 1), (3, 2), (7, 5), (12, 7), (16, 3)]
 
 
 @pytest.mark.parametrize("n, k", SIZES)
-def test_solve_matches_lapack(n, k):
+def test_solve_matches_lapack(n, k, path):
     rng = np.random.default_rng(n * 100 + k)
     a, b = _system(rng, n, k, batch=(2, 5))
     x = jax.jit(jax.vmap(jax.vmap(linalg.solve)))(a, b)
@@ -46,7 +54,7 @@ def test_cpu_programs_call_the_native_kernel():
     assert "lapack" not in text
 
 
-def test_pivoting():
+def test_pivoting(path):
     """Zero and tiny leading pivots need row exchanges: a permuted well-conditioned matrix."""
     rng = np.random.default_rng(3)
     for trial in range(20):
@@ -59,7 +67,7 @@ def test_pivoting():
                                    rtol=1e-9, atol=1e-10)
 
 
-def test_float32():
+def test_float32(path):
     rng = np.random.default_rng(4)
     a, b = _system(rng, 12, 24, batch=(50,))
     x = jax.vmap(linalg.solve)(a.astype(np.float32), b.astype(np.float32))
@@ -67,7 +75,7 @@ def test_float32():
     np.testing.assert_allclose(np.asarray(x), np.linalg.solve(a, b), rtol=1e-4, atol=1e-4)
 
 
-def test_singular_is_not_finite_and_does_not_touch_other_systems():
+def test_singular_is_not_finite_and_does_not_touch_other_systems(path):
     rng = np.random.default_rng(5)
     a, b = _system(rng, 12, 12, batch=(4,))
     a[2] = 0.0
@@ -84,7 +92,7 @@ def test_inv():
                                atol=1e-12)
 
 
-def test_derivatives_match_finite_differences():
+def test_derivatives_match_finite_differences(path):
     """Forward and reverse mode in both arguments, under vmap."""
     rng = np.random.default_rng(7)
     a, b = _system(rng, 12, 3, batch=(3,))
@@ -100,6 +108,19 @@ def test_derivatives_match_finite_differences():
     ga, gb = jax.grad(loss, argnums=(0, 1))(a, b)
     np.testing.assert_allclose(float(jvp), float(fd), rtol=1e-6)
     np.testing.assert_allclose(float(jnp.sum(ga * da) + jnp.sum(gb * db)), float(fd), rtol=1e-6)
+
+
+def test_gpu_programs_call_one_pallas_kernel(monkeypatch):
+    """Lowered for a CUDA GPU (on this CPU: JAX's Triton lowering needs no GPU), a vmapped solve
+    is one Triton kernel, with neither cuSOLVER's nor cuBLAS' calls."""
+    monkeypatch.setattr(linalg, "_use_pallas", lambda: True)
+    monkeypatch.setattr(riccati_pallas, "_on_gpu", lambda: True)
+    a, b = _system(np.random.default_rng(9), 12, 24, batch=(50,))
+    a, b = a.astype(np.float32), b.astype(np.float32)
+    text = jax.jit(jax.vmap(linalg.solve)).trace(a, b).lower(
+        lowering_platforms=("cuda",)).as_text()
+    assert text.count("__gpu$xla.gpu.triton") == 1
+    assert "cusolver" not in text.lower() and "cublas" not in text.lower()
 
 
 def test_native_and_xla_paths_agree():

@@ -203,3 +203,31 @@ def test_warm_started_qp_with_swing_feet_converges():
     assert int(first.status) == Status.SUCCESS
     assert int(second.status) == Status.SUCCESS
     assert int(second.stats.iterations) <= 15
+
+
+@pytest.mark.parametrize("riccati", ["pallas", "pallas_parallel"])
+def test_gpu_rti_step_is_triton_kernels_and_fusions(base, riccati, monkeypatch):
+    """The float32 RTI step lowered for a CUDA GPU (on this CPU) calls no vendor library: its
+    custom calls are Triton kernels only (the Riccati sweeps and ``linalg.solve``'s Pallas
+    kernel), so no cuSOLVER / cuBLAS call with its host-side set-up sits between the kernels of
+    a single robot's step."""
+    import re
+
+    from nmpc_jax import linalg
+    from nmpc_jax.qp import riccati_pallas
+
+    monkeypatch.setattr(linalg, "_use_pallas", lambda: True)
+    monkeypatch.setattr(riccati_pallas, "_on_gpu", lambda: True)
+    options = dataclasses.replace(
+        OPTIONS, qp=dataclasses.replace(OPTIONS.qp, riccati=riccati, kernel="xla"))
+
+    def cast(tree):
+        return jax.tree.map(lambda a: a.astype(jnp.float32), tree)
+
+    ocp32, x032 = cast(base.ocp), cast(base.x0)
+    state = rti.init_state(ocp32, x032, cast(base.guess))
+    text = jax.jit(lambda o, s, x: rti.rti_step(o, s, x, options)).trace(
+        ocp32, state, x032).lower(lowering_platforms=("cuda",)).as_text()
+    calls = set(re.findall(r"custom_call @([\w$.]+)", text))
+    assert calls == {"__gpu$xla.gpu.triton"}
+    assert "triangular_solve" not in text

@@ -47,56 +47,6 @@ from nmpc_jax.qp.riccati_pallas import PaddedFactor, PaddedVector, operands
 from nmpc_jax.types import Array
 
 
-def _solve(T: Array, rhs: tuple, n_real: int) -> tuple:
-    """X with T X = R for each R in ``rhs`` (matrices (n, m) or vectors (n,)), T (n, n) with
-    the identity on its padded rows and columns n_real... (their rows of R zero).
-
-    Gauss-Jordan elimination with partial pivoting, unrolled over the static size: step j
-    picks the not yet used row r with the largest |T[r, j]| (masked reductions), eliminates
-    column j from every other row, and records r; at the end X[j] = R[r_j] / T[r_j, j], the
-    row permutation applied as a product with its permutation matrix."""
-    n = T.shape[0]
-    dt = T.dtype
-    row = jax.lax.broadcasted_iota(jnp.int32, (n, n), 0)
-    col = jax.lax.broadcasted_iota(jnp.int32, (n, n), 1)
-    # Row indices as floats: the pivot search's reductions are float max / min.
-    idx = jax.lax.broadcasted_iota(jnp.int32, (n,), 0).astype(dt)
-    zero = jnp.zeros((), dt)
-    one = jnp.ones((), dt)
-    real = idx < n_real
-    # Padded rows: X = R there (the identity, never eliminated).
-    perm = jnp.where((row == col) & (row >= n_real), one, zero)
-    dinv = jnp.where(real, zero, one)
-    unused = real
-    A = T
-    R = list(rhs)
-    for j in range(n_real):
-        a_col = jnp.sum(jnp.where(col == j, A, zero), axis=1)
-        cand = jnp.where(unused, jnp.abs(a_col), -1.0)
-        best = jnp.max(cand)
-        r = jnp.min(jnp.where(cand == best, idx, jnp.asarray(n, dt)))
-        is_r = idx == r
-        pivot = jnp.sum(jnp.where(is_r, a_col, zero))
-        f = jnp.where(is_r, zero, a_col / pivot)
-        a_r = jnp.sum(jnp.where(is_r[:, None], A, zero), axis=0)
-        A = A - f[:, None] * a_r[None, :]
-        for i, Ri in enumerate(R):
-            if Ri.ndim == 1:
-                R[i] = Ri - f * jnp.sum(jnp.where(is_r, Ri, zero))
-            else:
-                R[i] = Ri - f[:, None] * jnp.sum(jnp.where(is_r[:, None], Ri, zero), axis=0)[None, :]
-        unused = unused & ~is_r
-        perm = jnp.where((row == j) & (col.astype(dt) == r), one, perm)
-        dinv = jnp.where(idx == j, one / pivot, dinv)
-    out = []
-    for Ri in R:
-        if Ri.ndim == 1:
-            out.append(dinv * rp._mv(perm, Ri))
-        else:
-            out.append(dinv[:, None] * rp._mm(perm, Ri))
-    return tuple(out)
-
-
 def _sym(m: Array) -> Array:
     return 0.5 * (m + m.T)
 
@@ -109,8 +59,8 @@ def _combine(e1, e2, n_real: int):
     n = F1.shape[0]
     eye = jnp.where(jax.lax.broadcasted_iota(jnp.int32, (n, n), 0)
                     == jax.lax.broadcasted_iota(jnp.int32, (n, n), 1), 1.0, 0.0).astype(F1.dtype)
-    WF, Wc, WC = _solve(eye + rp._mm(C1, J2), (F1, c1 + rp._mv(C1, eta2), rp._mm(C1, F2.T)),
-                        n_real)
+    WF, Wc, WC = rp._gauss_jordan(eye + rp._mm(C1, J2),
+                                   (F1, c1 + rp._mv(C1, eta2), rp._mm(C1, F2.T)), n_real)
     F = rp._mm(F2, WF)
     c = rp._mv(F2, Wc) + c2
     C = _sym(rp._mm(F2, WC) + C2)
