@@ -30,6 +30,9 @@ def _solver_args(p: argparse.ArgumentParser) -> None:
                         "sequential scans, associative (parallel-in-time) scans, one fused "
                         "GPU kernel per sweep (pallas), or pallas with the factorisation as a "
                         "parallel-in-time scan of GPU kernels (pallas_parallel: one robot)")
+    g.add_argument("--speculative-iterations", type=int, default=None,
+                   help="IPM iterations before the first convergence test (XLA's IPM: no "
+                        "predicate copied to the host for them; same results)")
     g.add_argument("--kernel", choices=("auto", "xla", "native"), default=None,
                    help="IPM implementation: auto (native C++ kernel on a CPU, XLA on a GPU), "
                         "xla (XLA operations everywhere) or native (CPU only)")
@@ -159,6 +162,8 @@ def _solver_config(args):
         unroll=base.unroll if args.unroll is None else args.unroll,
         riccati=base.riccati if args.riccati is None else args.riccati,
         kernel=base.kernel if args.kernel is None else args.kernel,
+        speculative_iterations=base.speculative_iterations
+        if args.speculative_iterations is None else args.speculative_iterations,
     )
 
 

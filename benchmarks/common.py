@@ -194,6 +194,7 @@ class SolverConfig:
     unroll: int = rti.RTIOptions().qp.unroll
     riccati: str = rti.RTIOptions().qp.riccati
     kernel: str = rti.RTIOptions().qp.kernel
+    speculative_iterations: int = rti.RTIOptions().qp.speculative_iterations
 
     def options(self) -> rti.RTIOptions:
         base = rti.RTIOptions()
@@ -201,7 +202,8 @@ class SolverConfig:
             base, newton_iterations=self.newton_iterations,
             qp=dataclasses.replace(base.qp, max_iterations=self.qp_max_iterations,
                                    tolerance=self.qp_tolerance, unroll=self.unroll,
-                                   riccati=self.riccati, kernel=self.kernel),
+                                   riccati=self.riccati, kernel=self.kernel,
+                                   speculative_iterations=self.speculative_iterations),
         )
 
 

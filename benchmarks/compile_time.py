@@ -120,7 +120,8 @@ def _spawn(target: str, config: CompileConfig, cache_dir: str, device: str | Non
            "--newton-iterations", str(config.solver.newton_iterations),
            "--qp-max-iterations", str(config.solver.qp_max_iterations),
            "--unroll", str(config.solver.unroll), "--riccati", config.solver.riccati,
-           "--kernel", config.solver.kernel]
+           "--kernel", config.solver.kernel,
+           "--speculative-iterations", str(config.solver.speculative_iterations)]
     if config.solver.qp_tolerance is not None:
         cmd += ["--qp-tolerance", repr(config.solver.qp_tolerance)]
     if device:

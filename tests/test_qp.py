@@ -244,3 +244,43 @@ def test_input_only_newton_matrix(size):
         assert _rel(sol.iterate.x, xs) <= 1e-7 and _rel(sol.iterate.u, us) <= 1e-7
     else:
         assert int(sol.status) == Status.MAX_ITERATIONS
+
+
+@pytest.mark.parametrize("max_iterations", [100, 1], ids=["converged", "capped-at-1"])
+def test_speculative_iterations_change_nothing(max_iterations):
+    """Iterations before the loop's first test are masked once the solve stops: XLA's IPM gives
+    the same statuses, iteration counts, residuals and iterates with 0, 2 and 7 of them (the
+    batch's problems take 6, 7 and 10 iterations: some stop inside those 7, some go on in the
+    loop; and above a cap of 1), alone and in a batch whose problems stop at different
+    iterations and in different states (NaN data: NONFINITE at the start)."""
+    qps = _batch_qps()
+    A = np.array(qps[1].A)
+    A[3, 0, 0] = np.nan
+    qps = [*qps, _modified(qps[1], A=A)]
+    batch = _stack(qps)
+    runs = {}
+    ks = (0, 2, 7) if max_iterations > 1 else (0, 2)
+    for k in ks:
+        options = IPMOptions(max_iterations=max_iterations, kernel="xla",
+                             speculative_iterations=k)
+        runs[k] = jax.jit(jax.vmap(lambda qp, o=options: solve_qp(qp, options=o)))(batch)
+    base = runs[0]
+    counts = [int(i) for i in base.stats.iterations]
+    assert int(base.status[-1]) == Status.NONFINITE
+    if max_iterations > 1:
+        assert min(counts[:3]) < 7 < max(counts[:3])
+    for k in ks[1:]:
+        np.testing.assert_array_equal(np.asarray(runs[k].status), np.asarray(base.status))
+        np.testing.assert_array_equal(np.asarray(runs[k].stats.iterations), counts)
+        for a, b in zip(jax.tree.leaves((runs[k].iterate, runs[k].stats)),
+                        jax.tree.leaves((base.iterate, base.stats))):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=1e-13)
+    if max_iterations > 1:
+        one = _solve(qps[0], options=IPMOptions(max_iterations=max_iterations, kernel="xla",
+                                                speculative_iterations=2))
+        assert int(one.stats.iterations) == counts[0]
+
+
+def test_speculative_iterations_must_be_nonnegative():
+    with pytest.raises(ValueError, match="speculative_iterations"):
+        IPMOptions(speculative_iterations=-1)

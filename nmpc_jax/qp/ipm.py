@@ -72,6 +72,16 @@ class IPMOptions:
                             convergence test always use the full C, so a nonzero C under False
                             only makes the Newton steps inexact (slower convergence, never a
                             wrong SUCCESS).
+    speculative_iterations: iterations of the XLA implementation run before its loop's first
+                            convergence test, each masked once the solve has stopped, so the
+                            iterates, status and iteration count are those of 0 (the
+                            default).  On a GPU every test of the ``while`` loop copies its
+                            predicate to the host and waits for it: in a trace of one robot's
+                            RTI step on an H100 (session 16) about 0.1 ms from that copy to the
+                            next iteration's first kernel, per test.  2 suits the RTI, whose
+                            warm-started QPs took at least 2 iterations on every tick measured;
+                            each iteration costs one more copy of the loop body in the compiled
+                            program.  No effect on the native kernel.
     kernel:                 "auto" (default): where JAX's default backend is the CPU, with
                             ``riccati="sequential"``, the whole solve runs as one native call
                             (``qp.native``: this algorithm in C++, several times faster than
@@ -92,6 +102,7 @@ class IPMOptions:
     state_constraints: bool = True
     riccati: str = "auto"
     kernel: str = "auto"
+    speculative_iterations: int = 0
 
     def __post_init__(self):
         if self.max_iterations < 1:
@@ -102,6 +113,9 @@ class IPMOptions:
             raise ValueError("fraction_to_boundary must lie in (0, 1).")
         if self.unroll < 1:
             raise ValueError(f"unroll must be >= 1, got {self.unroll}.")
+        if self.speculative_iterations < 0:
+            raise ValueError("speculative_iterations must be >= 0, got "
+                             f"{self.speculative_iterations}.")
         if self.riccati not in RICCATIS:
             raise ValueError(f"riccati must be one of {RICCATIS}, got {self.riccati!r}.")
         if self.kernel not in KERNELS:
@@ -449,11 +463,13 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
         jnp.int32(Status.NONFINITE),
         jnp.where(converged(stats0), jnp.int32(Status.SUCCESS), jnp.int32(_RUNNING)),
     )
-    it, _, status, stats, _ = jax.lax.while_loop(
-        lambda c: c[2] == _RUNNING,
-        body,
-        (init, jnp.zeros((), jnp.int32), status0, stats0, res0),
-    )
+    carry = (init, jnp.zeros((), jnp.int32), status0, stats0, res0)
+    # Iterations before the loop's first test (no predicate copied to the host): each is kept
+    # only while the solve runs, so the result is the loop's.
+    for _ in range(min(options.speculative_iterations, options.max_iterations)):
+        running = carry[2] == _RUNNING
+        carry = jax.tree.map(lambda new, old: jnp.where(running, new, old), body(carry), carry)
+    it, _, status, stats, _ = jax.lax.while_loop(lambda c: c[2] == _RUNNING, body, carry)
     return QPSolution(iterate=it, status=status, stats=stats)
 
 

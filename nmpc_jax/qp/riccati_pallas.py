@@ -220,7 +220,8 @@ def _gauss_jordan(T: Array, rhs: tuple, n_real: int) -> tuple:
             if Ri.ndim == 1:
                 R[i] = Ri - f * jnp.sum(jnp.where(is_r, Ri, zero))
             else:
-                R[i] = Ri - f[:, None] * jnp.sum(jnp.where(is_r[:, None], Ri, zero), axis=0)[None, :]
+                r_row = jnp.sum(jnp.where(is_r[:, None], Ri, zero), axis=0)
+                R[i] = Ri - f[:, None] * r_row[None, :]
         unused = unused & ~is_r
         perm = jnp.where((row == j) & (col.astype(dt) == r), one, perm)
         dinv = jnp.where(idx == j, one / pivot, dinv)
