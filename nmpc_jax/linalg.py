@@ -8,8 +8,8 @@ the arithmetic takes microseconds.  On a CPU ``solve`` therefore runs the native
 (``qp/native/dense_solve.cc``: Gaussian elimination with LAPACK's partial-pivoting rule, one FFI
 call for the whole batch).  On a GPU, XLA's solve is cuSOLVER's batched getrf and two cuBLAS
 triangular solves with their pointer arrays and pivot conversion: about ten small kernels per
-solve with the host in between (about 0.35 ms of a single-robot RTI step on an H100, in a trace
-of session 16).  There ``solve`` is one Pallas kernel instead, one program per system:
+solve with the host in between (0.18-0.36 ms of idle card per single-robot RTI step, in traces
+of session 16 on an H200 and an H100).  There ``solve`` is one Pallas kernel instead, one program per system:
 Gauss-Jordan elimination with the same partial-pivoting rule on the matrix in registers
 (``qp.riccati_pallas._gauss_jordan``).  Where the native kernels cannot be built
 (``qp.native.available()``), XLA's solve runs on CPUs.
