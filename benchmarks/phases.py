@@ -206,13 +206,7 @@ def main(argv: list[str] | None = None) -> dict:
         if args.profile < 1:
             parser.error("--summarize needs --profile STEPS, the number of calls traced")
         with gzip.open(args.summarize) as f:
-            out = summarize_trace(json.load(f)["traceEvents"], args.profile)
-        text = json.dumps(out, indent=2)
-        if args.json:
-            with open(args.json, "w") as f:
-                f.write(text)
-        print(text)
-        return out
+            return _emit(summarize_trace(json.load(f)["traceEvents"], args.profile), args.json)
     if args.device:
         os.environ["JAX_PLATFORMS"] = "cuda" if args.device == "gpu" else "cpu"
     if args.profile:
@@ -225,11 +219,15 @@ def main(argv: list[str] | None = None) -> dict:
     from benchmarks import common
 
     solver = common.SolverConfig(kernel=args.kernel, riccati=args.riccati)
-    out = run(args.N, args.dtype, args.repeats, solver=solver,
-              profile_steps=args.profile, trace_file=args.trace)
+    return _emit(run(args.N, args.dtype, args.repeats, solver=solver,
+                     profile_steps=args.profile, trace_file=args.trace), args.json)
+
+
+def _emit(out: dict, path: str | None) -> dict:
+    """Print ``out`` as JSON (and write it to ``path``)."""
     text = json.dumps(out, indent=2)
-    if args.json:
-        with open(args.json, "w") as f:
+    if path:
+        with open(path, "w") as f:
             f.write(text)
     print(text)
     return out

@@ -197,6 +197,17 @@ def _affine_scan(Phi: Array, phi: Array, end: Array, reverse: bool) -> Array:
     return phi
 
 
+def _pass_operands(M: Array, b: Array):
+    """A vector pass's N, sizes (nx, nu, nx_p, nu_p), padded M and b, and the shapes of its
+    stage maps (Phi (N, nx_p, nx_p), phi (N, nx_p))."""
+    N = b.shape[0]
+    nx, nu, nx_p, nu_p = rp._sizes(rp._array(M))
+    M_p = rp._or_pad(M, lambda a: rp._pad_M(a, nx, nx_p, nu_p))
+    maps = (jax.ShapeDtypeStruct((N, nx_p, nx_p), b.dtype),
+            jax.ShapeDtypeStruct((N, nx_p), b.dtype))
+    return N, (nx, nu, nx_p, nu_p), M_p, rp._pad_axis(b, -1, nx_p), maps
+
+
 def _forward_init_kernel(M_ref, b_ref, K_ref, k_ref, Phi_ref, phi_ref, *, nx_p):
     """Stage k's closed-loop map x -> (A + B K) x + (B k + b)."""
     s = pl.program_id(0)
@@ -222,14 +233,11 @@ def forward(
 ) -> tuple[Array, Array]:
     """``riccati.forward`` in parallel time: states (N + 1, nx) and inputs (N, nu)."""
     del unroll
-    N = b.shape[0]
-    nx, nu, nx_p, nu_p = rp._sizes(rp._array(M))
+    N, (nx, nu, nx_p, nu_p), M_p, b_p, maps = _pass_operands(M, b)
     dt = b.dtype
-    M_p = rp._or_pad(M, lambda a: rp._pad_M(a, nx, nx_p, nu_p))
-    b_p, x0_p = rp._pad_axis(b, -1, nx_p), rp._pad_axis(x0, -1, nx_p)
-    Phi, phi = rp._call(_forward_init_kernel, (
-        jax.ShapeDtypeStruct((N, nx_p, nx_p), dt), jax.ShapeDtypeStruct((N, nx_p), dt)),
-        M_p, b_p, factor.K_pad, vector.k_pad, grid=(N,), nx_p=nx_p)
+    x0_p = rp._pad_axis(x0, -1, nx_p)
+    Phi, phi = rp._call(_forward_init_kernel, maps, M_p, b_p, factor.K_pad, vector.k_pad,
+                        grid=(N,), nx_p=nx_p)
     xs = _affine_scan(Phi, phi, x0_p, reverse=False)
     xs, us = rp._call(_forward_final_kernel, (
         jax.ShapeDtypeStruct((N + 1, nx_p), dt), jax.ShapeDtypeStruct((N, nu_p), dt)),
@@ -270,15 +278,11 @@ def solve_vector(
 ) -> PaddedVector:
     """``riccati.solve_vector`` in parallel time."""
     del unroll
-    N = b.shape[0]
-    nx, nu, nx_p, nu_p = rp._sizes(rp._array(M))
+    N, (nx, nu, nx_p, nu_p), M_p, b_p, maps = _pass_operands(M, b)
     dt = b.dtype
-    M_p = rp._or_pad(M, lambda a: rp._pad_M(a, nx, nx_p, nu_p))
-    b_p, qN_p = rp._pad_axis(b, -1, nx_p), rp._pad_axis(q_N, -1, nx_p)
-    h_p = rp._pad_z(h, -1, nx, nx_p, nu_p)
-    Phi, phi = rp._call(_solve_vector_init_kernel, (
-        jax.ShapeDtypeStruct((N, nx_p, nx_p), dt), jax.ShapeDtypeStruct((N, nx_p), dt)),
-        M_p, b_p, factor.P_pad, factor.K_pad, h_p, grid=(N,), nx_p=nx_p)
+    qN_p, h_p = rp._pad_axis(q_N, -1, nx_p), rp._pad_z(h, -1, nx, nx_p, nu_p)
+    Phi, phi = rp._call(_solve_vector_init_kernel, maps, M_p, b_p, factor.P_pad, factor.K_pad,
+                        h_p, grid=(N,), nx_p=nx_p)
     ps = _affine_scan(Phi, phi, qN_p, reverse=True)
     p, k = rp._call(_solve_vector_final_kernel, (
         jax.ShapeDtypeStruct((N + 1, nx_p), dt), jax.ShapeDtypeStruct((N, nu_p), dt)),
