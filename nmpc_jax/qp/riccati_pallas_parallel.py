@@ -17,8 +17,9 @@ programs that run side by side:
      P_{k+1}, p_{k+1}, exactly the stage of the sequential sweep.
 
 The combination solves (I + C_1 J_2) W = [F_1, c_1 + C_1 eta_2, C_1 F_2^T]; the matrix is not
-symmetric (its eigenvalues are >= 1), so it is solved by Gauss-Jordan elimination with partial
-pivoting in registers.
+symmetric, and although its eigenvalues are >= 1 an elimination without row exchanges can meet
+a zero pivot, so it is solved by Gauss-Jordan elimination with partial pivoting in registers
+(``riccati_pallas._gauss_jordan``).
 
 The vector passes (``solve_vector``, ``forward``, the costates' ``affine_backward``) are affine
 recursions v_k = Phi_k v_{k+-1} + phi_k, scanned the same way: a kernel makes each stage's map
@@ -29,7 +30,9 @@ feed-forward k).
 The work is ~N log2 N combinations against N stages, so under ``vmap`` (a grid axis per robot)
 the sequential kernels of ``riccati_pallas`` are the better choice: this backend is for one
 robot's latency.  The factor and vector are ``riccati_pallas``' padded types; the results are
-those of ``qp.riccati`` to round-off.
+those of ``qp.riccati`` to round-off.  (One H100, N = 50, float32, the HyQ closed loop, session
+16: RTI step 1.86 ms against 2.38 ms with ``riccati_pallas`` in the same run; the factorisation
+73 us of kernel time per IPM iteration against 242 us; ``benchmarks/README.md``.)
 
 Off a GPU the kernels run in Pallas' interpret mode (the tests check them there against
 ``qp.riccati`` in float64).
