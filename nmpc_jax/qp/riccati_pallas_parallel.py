@@ -32,7 +32,8 @@ the sequential kernels of ``riccati_pallas`` are the better choice: this backend
 robot's latency.  The factor and vector are ``riccati_pallas``' padded types; the results are
 those of ``qp.riccati`` to round-off.  (One H100, N = 50, float32, the HyQ closed loop, session
 16: RTI step 1.86 ms against 2.38 ms with ``riccati_pallas`` in the same run; the factorisation
-73 us of kernel time per IPM iteration against 242 us; ``benchmarks/README.md``.)
+73 us of kernel time per IPM iteration, where the sequential kernel took 242 us in a trace on an
+H200; ``benchmarks/README.md``.)
 
 Off a GPU the kernels run in Pallas' interpret mode (the tests check them there against
 ``qp.riccati`` in float64).
