@@ -57,13 +57,14 @@ def test_cpu_programs_call_the_native_kernel():
 def test_pivoting(path):
     """Zero and tiny leading pivots need row exchanges: a permuted well-conditioned matrix."""
     rng = np.random.default_rng(3)
+    solve = jax.jit(linalg.solve)
     for trial in range(20):
         n = 12
         perm = np.eye(n)[rng.permutation(n)]
         a = perm @ (np.eye(n) + 0.3 * rng.normal(size=(n, n)))
         a[0, 0] = 0.0 if trial % 2 else 1e-14
         b = rng.normal(size=(n, 24))
-        np.testing.assert_allclose(np.asarray(linalg.solve(a, b)), np.linalg.solve(a, b),
+        np.testing.assert_allclose(np.asarray(solve(a, b)), np.linalg.solve(a, b),
                                    rtol=1e-9, atol=1e-10)
 
 
