@@ -57,7 +57,7 @@ def test_cpu_programs_call_the_native_kernel():
 def test_pivoting(path):
     """Zero and tiny leading pivots need row exchanges: a permuted well-conditioned matrix."""
     rng = np.random.default_rng(3)
-    solve = jax.jit(linalg.solve)
+    solve = jax.jit(lambda a_, b_: linalg.solve(a_, b_))  # a new function: its own jit cache
     for trial in range(20):
         n = 12
         perm = np.eye(n)[rng.permutation(n)]
@@ -107,6 +107,7 @@ def test_derivatives_match_finite_differences(path):
     fd = (loss(a + h * da, b + h * db) - loss(a - h * da, b - h * db)) / (2 * h)
     _, jvp = jax.jvp(loss, (a, b), (da, db))
     ga, gb = jax.grad(loss, argnums=(0, 1))(a, b)
+    assert abs(float(fd)) > 1e-3  # a derivative that is not zero was compared
     np.testing.assert_allclose(float(jvp), float(fd), rtol=1e-6)
     np.testing.assert_allclose(float(jnp.sum(ga * da) + jnp.sum(gb * db)), float(fd), rtol=1e-6)
 
