@@ -34,13 +34,8 @@ def _xla_solve(a: Array, b: Array) -> Array:
 
 
 def _solve_kernel(a_ref, b_ref, x_ref, *, n):
-    """x = a^{-1} b for one padded system: a's padded block made the identity in registers."""
-    a = a_ref[...]
-    size = a.shape[0]
-    row = jax.lax.broadcasted_iota(jnp.int32, (size, size), 0)
-    col = jax.lax.broadcasted_iota(jnp.int32, (size, size), 1)
-    a = a + jnp.where((row == col) & (row >= n), 1.0, 0.0).astype(a.dtype)
-    x_ref[...] = riccati_pallas._gauss_jordan(a, (b_ref[...],), n)[0]
+    """x = a^{-1} b for one zero-padded system."""
+    x_ref[...] = riccati_pallas._gauss_jordan(a_ref[...], (b_ref[...],), n)[0]
 
 
 def _pallas_solve(a: Array, b: Array) -> Array:

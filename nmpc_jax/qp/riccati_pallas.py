@@ -184,8 +184,9 @@ def _cholesky_inverse(Z: Array, n_real: int) -> Array:
 
 
 def _gauss_jordan(T: Array, rhs: tuple, n_real: int) -> tuple:
-    """X with T X = R for each R in ``rhs`` (matrices (n, m) or vectors (n,)), T (n, n) with
-    the identity on its padded rows and columns n_real... (their rows of R zero).
+    """X with T X = R for each R in ``rhs`` (matrices (n, m) or vectors (n,)), T (n, n) padded
+    beyond n_real with zero rows and columns off its padded block, which is never read (the
+    padded rows of R zero, and those of X come out zero).
 
     Gauss-Jordan elimination with partial pivoting, unrolled over the static size: step j
     picks the not yet used row r with the largest |T[r, j]| (masked reductions), eliminates

@@ -202,14 +202,15 @@ def _affine_scan(Phi: Array, phi: Array, end: Array, reverse: bool) -> Array:
 
 
 def _pass_operands(M: Array, b: Array):
-    """A vector pass's N, sizes (nx, nu, nx_p, nu_p), padded M and b, and the shapes of its
-    stage maps (Phi (N, nx_p, nx_p), phi (N, nx_p))."""
+    """A vector pass's N, sizes (nx, nu, nx_p, nu_p), padded M and b, the shapes of its stage
+    maps (Phi (N, nx_p, nx_p), phi (N, nx_p)) and of its values ((N + 1, nx_p), (N, nu_p))."""
     N = b.shape[0]
     nx, nu, nx_p, nu_p = rp._sizes(rp._array(M))
     M_p = rp._or_pad(M, lambda a: rp._pad_M(a, nx, nx_p, nu_p))
-    maps = (jax.ShapeDtypeStruct((N, nx_p, nx_p), b.dtype),
-            jax.ShapeDtypeStruct((N, nx_p), b.dtype))
-    return N, (nx, nu, nx_p, nu_p), M_p, rp._pad_axis(b, -1, nx_p), maps
+    dt = b.dtype
+    maps = (jax.ShapeDtypeStruct((N, nx_p, nx_p), dt), jax.ShapeDtypeStruct((N, nx_p), dt))
+    values = (jax.ShapeDtypeStruct((N + 1, nx_p), dt), jax.ShapeDtypeStruct((N, nu_p), dt))
+    return N, (nx, nu, nx_p, nu_p), M_p, rp._pad_axis(b, -1, nx_p), maps, values
 
 
 def _forward_init_kernel(M_ref, b_ref, K_ref, k_ref, Phi_ref, phi_ref, *, nx_p):
@@ -237,15 +238,13 @@ def forward(
 ) -> tuple[Array, Array]:
     """``riccati.forward`` in parallel time: states (N + 1, nx) and inputs (N, nu)."""
     del unroll
-    N, (nx, nu, nx_p, nu_p), M_p, b_p, maps = _pass_operands(M, b)
-    dt = b.dtype
+    N, (nx, nu, nx_p, nu_p), M_p, b_p, maps, values = _pass_operands(M, b)
     x0_p = rp._pad_axis(x0, -1, nx_p)
     Phi, phi = rp._call(_forward_init_kernel, maps, M_p, b_p, factor.K_pad, vector.k_pad,
                         grid=(N,), nx_p=nx_p)
     xs = _affine_scan(Phi, phi, x0_p, reverse=False)
-    xs, us = rp._call(_forward_final_kernel, (
-        jax.ShapeDtypeStruct((N + 1, nx_p), dt), jax.ShapeDtypeStruct((N, nu_p), dt)),
-        xs, x0_p, factor.K_pad, vector.k_pad, grid=(N + 1,), N=N)
+    xs, us = rp._call(_forward_final_kernel, values, xs, x0_p, factor.K_pad, vector.k_pad,
+                      grid=(N + 1,), N=N)
     return xs[:, :nx], us[:, :nu]
 
 
@@ -282,16 +281,13 @@ def solve_vector(
 ) -> PaddedVector:
     """``riccati.solve_vector`` in parallel time."""
     del unroll
-    N, (nx, nu, nx_p, nu_p), M_p, b_p, maps = _pass_operands(M, b)
-    dt = b.dtype
+    N, (nx, nu, nx_p, nu_p), M_p, b_p, maps, values = _pass_operands(M, b)
     qN_p, h_p = rp._pad_axis(q_N, -1, nx_p), rp._pad_z(h, -1, nx, nx_p, nu_p)
     Phi, phi = rp._call(_solve_vector_init_kernel, maps, M_p, b_p, factor.P_pad, factor.K_pad,
                         h_p, grid=(N,), nx_p=nx_p)
     ps = _affine_scan(Phi, phi, qN_p, reverse=True)
-    p, k = rp._call(_solve_vector_final_kernel, (
-        jax.ShapeDtypeStruct((N + 1, nx_p), dt), jax.ShapeDtypeStruct((N, nu_p), dt)),
-        ps, qN_p, M_p, b_p, factor.P_pad, factor.L_inv_pad, h_p, grid=(N + 1,), N=N,
-        nx_p=nx_p)
+    p, k = rp._call(_solve_vector_final_kernel, values, ps, qN_p, M_p, b_p, factor.P_pad,
+                    factor.L_inv_pad, h_p, grid=(N + 1,), N=N, nx_p=nx_p)
     return PaddedVector(p[:, :nx], k[:, :nu], p, k)
 
 
