@@ -197,9 +197,12 @@ def main(argv: list[str] | None = None) -> dict:
                         default="auto",
                         help="IPMOptions.riccati: sequential scans, associative scans or fused "
                              "kernels")
+    parser.add_argument("--speculative-iterations", type=int, default=0, metavar="K",
+                        help="IPMOptions.speculative_iterations (XLA's IPM: iterations run "
+                             "before the loop's first test)")
     args = parser.parse_args(argv)
-    if args.N < 2 or args.repeats < 1:
-        parser.error("--N must be >= 2 and --repeats >= 1")
+    if args.N < 2 or args.repeats < 1 or args.speculative_iterations < 0:
+        parser.error("--N must be >= 2, --repeats >= 1 and --speculative-iterations >= 0")
     if args.summarize:
         import gzip
 
@@ -218,7 +221,8 @@ def main(argv: list[str] | None = None) -> dict:
     jax.config.update("jax_enable_x64", True)
     from benchmarks import common
 
-    solver = common.SolverConfig(kernel=args.kernel, riccati=args.riccati)
+    solver = common.SolverConfig(kernel=args.kernel, riccati=args.riccati,
+                                 speculative_iterations=args.speculative_iterations)
     return _emit(run(args.N, args.dtype, args.repeats, solver=solver,
                      profile_steps=args.profile, trace_file=args.trace), args.json)
 
