@@ -5,15 +5,23 @@ closed-loop run, after a warm-up (which also compiles).
 its closed-loop call (``rti_step_warm_us``: the median of the repeats, per tick). The closed-loop
 call is the one a controller makes, after the plant, the generator and the SQP have run; the
 repeats find the tick's data and the solver's work arrays in cache. Their ratio, measured in one
-run, is the cost of the cold start."""
+run, is the cost of the cold start.
+
+``packed`` also runs each tick's RTI step as ``rti.PackedRTIStep`` (one input buffer, one output
+buffer; ``rti_step_packed_us``), on a buffer packed from the tick's inputs by a jitted
+``pack`` call right before (``pack_us``, timed apart: a controller fuses it with the program
+that makes the inputs).  Its status and QP iterations are checked against the tick's own step
+(``packed_mismatches``: ticks where they differ)."""
 
 from __future__ import annotations
 
 import dataclasses
 
+import jax
 import numpy as np
 
 from benchmarks import common
+from nmpc_jax import rti
 from benchmarks.progress import Progress
 
 
@@ -26,6 +34,7 @@ class LatencyConfig:
     sqp: bool = True
     sqp_max_iterations: int = 50
     warm_repeats: int = 0
+    packed: bool = False
     solver: common.SolverConfig = common.SolverConfig()
 
     def __post_init__(self):
@@ -37,8 +46,19 @@ class LatencyConfig:
 def run_one(N: int, dtype: str, config: LatencyConfig, progress: bool = True) -> dict:
     options = config.solver.options()
     loop = common.ClosedLoop(N, dtype, options)
+    packed = {}
 
     def on_tick(tick: common.Tick, record: dict) -> None:
+        if config.packed:
+            if not packed:
+                packed["step"] = rti.PackedRTIStep(tick.ocp, tick.state, tick.x0, options)
+                packed["pack"] = jax.jit(packed["step"].pack)
+            flat, record["pack_s"] = common.timed(packed["pack"], tick.ocp, tick.state, tick.x0)
+            out, record["rti_step_packed_s"] = common.timed(packed["step"].step, flat)
+            result = packed["step"].unpack(out)[1]
+            record["packed_mismatch"] = int(
+                int(result.status) != record["status"]
+                or int(result.stats.iterations) != record["qp_iterations"])
         if config.warm_repeats:
             record["rti_step_warm_s"] = float(np.median([
                 common.timed(loop.rti_step, tick.ocp, tick.state, tick.x0, options=options)[1]
@@ -72,6 +92,11 @@ def run_one(N: int, dtype: str, config: LatencyConfig, progress: bool = True) ->
         out["rti_step_over_warm"] = common.summarize(
             np.divide(col("rti_step_s"), col("rti_step_warm_s")))
         raw.append("rti_step_warm_s")
+    if config.packed:
+        out["rti_step_packed_us"] = common.summarize(col("rti_step_packed_s"), 1e6)
+        out["pack_us"] = common.summarize(col("pack_s"), 1e6)
+        out["packed_mismatches"] = int(np.sum(col("packed_mismatch")))
+        raw += ["rti_step_packed_s", "pack_s"]
     if config.sqp:
         raw += ["sqp_s", "sqp_iterations", "sqp_qp_iterations"]
     out["per_tick"] = {key: col(key) for key in raw}
@@ -92,7 +117,7 @@ def run(config: LatencyConfig, progress: bool = True) -> dict:
 
 
 def print_report(report: dict) -> None:
-    rows, warm = [], []
+    rows, warm, packed = [], [], []
     for r in report["results"]:
         sqp = r.get("sqp_us", {})
         rows.append([
@@ -102,6 +127,10 @@ def print_report(report: dict) -> None:
             sqp.get("median"), r.get("sqp_iterations", {}).get("median"),
             ",".join(f"{k}:{v}" for k, v in r["rti_status"].items()),
         ])
+        if "rti_step_packed_us" in r:
+            packed.append([r["N"], r["dtype"], r["rti_step_us"]["median"],
+                           r["rti_step_packed_us"]["median"], r["rti_step_packed_us"]["min"],
+                           r["pack_us"]["median"], r["packed_mismatches"]])
         if "rti_step_warm_us" in r:
             warm.append([r["N"], r["dtype"], r["rti_step_us"]["median"],
                          r["rti_step_warm_us"]["median"], r["rti_step_over_warm"]["median"]])
@@ -111,6 +140,11 @@ def print_report(report: dict) -> None:
          "QP it max", "SQP", "SQP it", "RTI status"],
         rows,
     )
+    if packed:
+        common.print_table(
+            "RTI step with packed inputs and outputs (us; medians over the ticks)",
+            ["N", "dtype", "rti_step", "packed step", "packed min", "pack (apart)",
+             "mismatched ticks"], packed)
     if warm:
         common.print_table(
             "closed-loop RTI step against its warm repeats (us; medians over the ticks)",

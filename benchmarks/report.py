@@ -55,12 +55,17 @@ def _latency(r: dict) -> list[str]:
                f"--ticks {c['ticks']} --warmup {c['warmup']}"
                f"{'' if c['sqp'] else ' --no-sqp'}"
                f"{' --warm-repeats %d' % c['warm_repeats'] if c.get('warm_repeats') else ''}"
+               f"{' --packed' if c.get('packed') else ''}"
                f"{_solver_flags(c)}")
         s = x["rti_step_us"]
         warm = x.get("rti_step_warm_us")
         warm_cell = "" if not warm else (
             f"; warm repeats {_f(warm['median'])}, closed loop / warm "
             f"{x['rti_step_over_warm']['median']:.2f}")
+        packed = x.get("rti_step_packed_us")
+        if packed:
+            warm_cell += (f"; packed {_f(packed['median'])} ({_f(packed['min'])}–"
+                          f"{_f(packed['max'])}), pack apart {_f(x['pack_us']['median'])}")
         sqp = x.get("sqp_us")
         sqp_cell = "–" if not sqp else (f"{_f(sqp['median'])} ({_f(sqp['min'])}–"
                                         f"{_f(sqp['max'])})")

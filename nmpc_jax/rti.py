@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from nmpc_jax import ocp as ocp_lib
+from nmpc_jax import packing
 from nmpc_jax.integrators import Integrator
 from nmpc_jax.precision import full_precision
 from nmpc_jax.qp import IPMOptions, OCPQP, QPIterate, solve_qp
@@ -211,6 +212,42 @@ def rti_step(
     """prepare + feedback on an (already shifted) state."""
     validate_state(x0, ocp.stage.x_ref.dtype)
     return feedback(prepare(ocp, state, options), x0, options)
+
+
+class PackedRTIStep:
+    """``rti_step`` with its inputs (ocp, state, x0) in one flat buffer and its outputs
+    (new state, result) in another (``nmpc_jax.packing``, bit for bit).
+
+    For one robot on a GPU, where each input buffer of a call costs time before the program
+    starts: ``step(pack(ocp, state, x0))`` is ``rti_step``'s computation with one input buffer
+    and one output buffer instead of 27 and 23.  ``pack`` and ``unpack`` are pure and also work
+    inside the caller's own jitted code (fusing ``pack`` with the program that makes the
+    inputs, such as the reference generator, moves the per-buffer cost there out of the tick).
+    The layouts are those of the example arguments; other shapes or dtypes are a ValueError.
+    ``jax.vmap(packed.step)`` runs a batch of packed robots.
+    """
+
+    def __init__(self, ocp: OCPData, state: RTIState, x0: Array,
+                 options: RTIOptions = RTIOptions()):
+        validate_ocp(ocp)
+        dtype = ocp.stage.x_ref.dtype
+        validate_trajectory(state.trajectory, ocp.horizon, dtype)
+        validate_state(x0, dtype)
+        self.options = options
+        self.inputs = packing.layout((ocp, state, x0))
+        self.outputs = packing.layout(
+            jax.eval_shape(lambda *a: rti_step(*a, options=options), ocp, state, x0))
+        self.step = jax.jit(self._step)
+
+    def _step(self, flat: Array) -> Array:
+        ocp, state, x0 = self.inputs.unpack(flat)
+        return self.outputs.pack(rti_step(ocp, state, x0, self.options))
+
+    def pack(self, ocp: OCPData, state: RTIState, x0: Array) -> Array:
+        return self.inputs.pack((ocp, state, x0))
+
+    def unpack(self, flat: Array) -> tuple[RTIState, RTIResult]:
+        return self.outputs.unpack(flat)
 
 
 def solve_sqp(
