@@ -67,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--packed", action="store_true",
                    help="also time each tick's RTI step with its inputs and outputs in one "
                         "buffer each (rti.PackedRTIStep; fewer per-buffer costs on a GPU)")
+    p.add_argument("--controller", action="store_true",
+                   help="also time controller.Controller's tick (generator + RTI step as one "
+                        "program on persistent buffers), in lockstep with the loop")
     _solver_args(p)
 
     p = sub.add_parser("floor", help="device rates, work per robot-step and the batched floor")
@@ -198,7 +201,8 @@ def main(argv: list[str] | None = None) -> int:
         report = mod.run(mod.LatencyConfig(
             horizons=tuple(args.N), dtypes=tuple(args.dtype), ticks=args.ticks,
             warmup=args.warmup, sqp=not args.no_sqp, sqp_max_iterations=args.sqp_max_iterations,
-            warm_repeats=args.warm_repeats, packed=args.packed, solver=solver), progress)
+            warm_repeats=args.warm_repeats, packed=args.packed, controller=args.controller,
+            solver=solver), progress)
     elif args.command == "throughput":
         from benchmarks import throughput as mod
 

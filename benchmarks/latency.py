@@ -11,7 +11,12 @@ run, is the cost of the cold start.
 buffer; ``rti_step_packed_us``), on a buffer packed from the tick's inputs by a jitted
 ``pack`` call right before (``pack_us``, timed apart: a controller fuses it with the program
 that makes the inputs).  Its status and QP iterations are checked against the tick's own step
-(``packed_mismatches``: ticks where they differ)."""
+(``packed_mismatches``: ticks where they differ).
+
+``controller`` also runs, in lockstep with the loop, a ``controller.Controller`` fed each tick's
+state: the reference generator and the RTI step as one program on persistent (donated)
+buffers, the call a deployed controller makes (``controller_tick_us``: generator included).
+Its status and QP iterations are checked against the loop's (``controller_mismatches``)."""
 
 from __future__ import annotations
 
@@ -21,6 +26,7 @@ import jax
 import numpy as np
 
 from benchmarks import common
+from nmpc_jax import controller as controller_lib
 from nmpc_jax import rti
 from benchmarks.progress import Progress
 
@@ -35,6 +41,7 @@ class LatencyConfig:
     sqp_max_iterations: int = 50
     warm_repeats: int = 0
     packed: bool = False
+    controller: bool = False
     solver: common.SolverConfig = common.SolverConfig()
 
     def __post_init__(self):
@@ -47,8 +54,18 @@ def run_one(N: int, dtype: str, config: LatencyConfig, progress: bool = True) ->
     options = config.solver.options()
     loop = common.ClosedLoop(N, dtype, options)
     packed = {}
+    ctrl = None
+    if config.controller:
+        ctrl = controller_lib.Controller(
+            loop.x_init, loop.feet_init, loop.command, loop.gait_init, loop.ground, loop.model,
+            loop.weights, loop.params, horizon=N, dtype=loop.dtype, options=options)
 
     def on_tick(tick: common.Tick, record: dict) -> None:
+        if ctrl is not None:
+            out, record["controller_tick_s"] = common.timed(ctrl.step, tick.x0_64)
+            record["controller_mismatch"] = int(
+                int(out.status) != record["status"]
+                or int(out.qp_iterations) != record["qp_iterations"])
         if config.packed:
             if not packed:
                 packed["step"] = rti.PackedRTIStep(tick.ocp, tick.state, tick.x0, options)
@@ -97,6 +114,10 @@ def run_one(N: int, dtype: str, config: LatencyConfig, progress: bool = True) ->
         out["pack_us"] = common.summarize(col("pack_s"), 1e6)
         out["packed_mismatches"] = int(np.sum(col("packed_mismatch")))
         raw += ["rti_step_packed_s", "pack_s"]
+    if config.controller:
+        out["controller_tick_us"] = common.summarize(col("controller_tick_s"), 1e6)
+        out["controller_mismatches"] = int(np.sum(col("controller_mismatch")))
+        raw.append("controller_tick_s")
     if config.sqp:
         raw += ["sqp_s", "sqp_iterations", "sqp_qp_iterations"]
     out["per_tick"] = {key: col(key) for key in raw}
@@ -127,10 +148,11 @@ def print_report(report: dict) -> None:
             sqp.get("median"), r.get("sqp_iterations", {}).get("median"),
             ",".join(f"{k}:{v}" for k, v in r["rti_status"].items()),
         ])
-        if "rti_step_packed_us" in r:
-            packed.append([r["N"], r["dtype"], r["rti_step_us"]["median"],
-                           r["rti_step_packed_us"]["median"], r["rti_step_packed_us"]["min"],
-                           r["pack_us"]["median"], r["packed_mismatches"]])
+        if "rti_step_packed_us" in r or "controller_tick_us" in r:
+            p, c = r.get("rti_step_packed_us", {}), r.get("controller_tick_us", {})
+            packed.append([r["N"], r["dtype"], r["rti_step_us"]["median"], p.get("median"),
+                           r.get("pack_us", {}).get("median"), r.get("packed_mismatches"),
+                           c.get("median"), c.get("min"), r.get("controller_mismatches")])
         if "rti_step_warm_us" in r:
             warm.append([r["N"], r["dtype"], r["rti_step_us"]["median"],
                          r["rti_step_warm_us"]["median"], r["rti_step_over_warm"]["median"]])
@@ -142,9 +164,10 @@ def print_report(report: dict) -> None:
     )
     if packed:
         common.print_table(
-            "RTI step with packed inputs and outputs (us; medians over the ticks)",
-            ["N", "dtype", "rti_step", "packed step", "packed min", "pack (apart)",
-             "mismatched ticks"], packed)
+            "RTI step with packed buffers, and the controller's tick (generator + RTI step, "
+            "one program on persistent buffers; us, medians over the ticks)",
+            ["N", "dtype", "rti_step", "packed step", "pack (apart)", "mismatches",
+             "controller tick", "tick min", "mismatches"], packed)
     if warm:
         common.print_table(
             "closed-loop RTI step against its warm repeats (us; medians over the ticks)",

@@ -56,6 +56,7 @@ def _latency(r: dict) -> list[str]:
                f"{'' if c['sqp'] else ' --no-sqp'}"
                f"{' --warm-repeats %d' % c['warm_repeats'] if c.get('warm_repeats') else ''}"
                f"{' --packed' if c.get('packed') else ''}"
+               f"{' --controller' if c.get('controller') else ''}"
                f"{_solver_flags(c)}")
         s = x["rti_step_us"]
         warm = x.get("rti_step_warm_us")
@@ -66,6 +67,10 @@ def _latency(r: dict) -> list[str]:
         if packed:
             warm_cell += (f"; packed {_f(packed['median'])} ({_f(packed['min'])}–"
                           f"{_f(packed['max'])}), pack apart {_f(x['pack_us']['median'])}")
+        tick = x.get("controller_tick_us")
+        if tick:
+            warm_cell += (f"; controller tick (generator + RTI) {_f(tick['median'])} "
+                          f"({_f(tick['min'])}–{_f(tick['max'])})")
         sqp = x.get("sqp_us")
         sqp_cell = "–" if not sqp else (f"{_f(sqp['median'])} ({_f(sqp['min'])}–"
                                         f"{_f(sqp['max'])})")

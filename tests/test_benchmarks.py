@@ -83,7 +83,7 @@ def test_latency_report_schema(tmp_path):
     out = tmp_path / "latency.json"
     assert cli.main(["latency", "--N", str(N), "--dtype", "float64", "--ticks", "3",
                      "--warmup", "1", "--qp-max-iterations", "50", "--qp-tolerance", "1e-10",
-                     "--warm-repeats", "2", "--packed", "--quiet",
+                     "--warm-repeats", "2", "--packed", "--controller", "--quiet",
                      "--json", str(out)]) == 0
     rep = json.loads(out.read_text())
     assert rep["schema"] == common.SCHEMA and rep["benchmark"] == "latency"
@@ -93,12 +93,14 @@ def test_latency_report_schema(tmp_path):
     assert (row["N"], row["dtype"], row["ticks"]) == (N, "float64", 3)
     for key in ("prepare_us", "feedback_us", "prepare_plus_feedback_us", "rti_step_us",
                 "sqp_us", "qp_iterations", "sqp_iterations", "rti_step_warm_us",
-                "rti_step_over_warm", "rti_step_packed_us", "pack_us"):
+                "rti_step_over_warm", "rti_step_packed_us", "pack_us", "controller_tick_us"):
         _positive_finite_stats(row[key])
     assert len(row["per_tick"]["rti_step_warm_s"]) == 3
     assert len(row["per_tick"]["rti_step_packed_s"]) == 3
     # The packed step solved every tick as the tick's own step did.
     assert row["packed_mismatches"] == 0
+    # So did the controller, fed the loop's states in lockstep.
+    assert row["controller_mismatches"] == 0
     assert sum(row["rti_status"].values()) == 3
     with pytest.raises(ValueError, match="warm_repeats"):
         latency.LatencyConfig(warm_repeats=-1)
@@ -106,6 +108,7 @@ def test_latency_report_schema(tmp_path):
     assert "| 10 | float64 |" in table
     assert "warm repeats" in table and "--warm-repeats 2" in table
     assert "packed" in table and "--packed" in table
+    assert "controller tick" in table and "--controller" in table
 
 
 def test_phases_breakdown():

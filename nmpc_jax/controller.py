@@ -1,0 +1,143 @@
+"""One robot's NMPC tick as one program on persistent device buffers: the real-time controller.
+
+Each tick, ``Controller.step(x)`` runs the reference generator and one RTI step (the tick of
+``closed_loop.simulate_srbd``, without the plant) as a single jitted call with three inputs: the
+measured state, the problem data in one constant buffer, and the controller's carry (feet, gait
+phase, RTI state, command) in one buffer donated to the call, so the new carry is written where
+the old one was.  It returns the force to apply for this sampling period (the plan's first
+input), the RTI status and the QP iteration count.
+
+Why: on a GPU a call's cost depends on its buffers as much as on its kernels.  Each input buffer
+freshly made by another program costs time before the program starts, and XLA updates a
+program's CUDA graphs whenever the addresses of the buffers its kernels touch change (session 17,
+benchmarks/README: about 1 ms of graph updates in a traced closed-loop RTI step on an H100,
+which warm repeats on the same buffers do not pay).  Here the data and the carry keep their
+addresses from tick to tick.  On a CPU it is the same computation.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from nmpc_jax import packing, rti
+from nmpc_jax.reference import generator
+from nmpc_jax.reference.gait import GaitState
+from nmpc_jax.terrain import Heightmap
+from nmpc_jax.types import Array, ModelData, OCPData, Weights
+from nmpc_jax.validation import validate_state
+
+
+class ControllerData(NamedTuple):
+    """What stays fixed from tick to tick (one constant buffer)."""
+
+    heightmap: Heightmap
+    model: ModelData
+    weights: Weights
+    params: generator.GeneratorParams
+
+
+class ControllerCarry(NamedTuple):
+    """What one tick hands to the next (one donated buffer): the feet of the next tick, the gait
+    phase, the (shifted) RTI state and the user command."""
+
+    feet: Array
+    gait: GaitState
+    rti: rti.RTIState
+    command: generator.Command
+
+
+class TickOutput(NamedTuple):
+    """u0: the forces to apply (the plan's first input, (12,) in the solver dtype); status: the
+    RTI status; qp_iterations: the IPM iterations of the tick."""
+
+    u0: Array
+    status: Array
+    qp_iterations: Array
+
+
+class _Config(NamedTuple):
+    """The static part of a controller (hashable): programs are shared by equal configs."""
+
+    carry: packing.Layout
+    data: packing.Layout
+    horizon: int
+    dtype: jnp.dtype
+    options: rti.RTIOptions
+
+
+def _problem(config: _Config, data: ControllerData, x, feet, gait, command):
+    """The tick's OCP in the RTI dtype, the next tick's feet and gait state."""
+    stage, gait_next = generator.generate(x, feet, command, gait, data.heightmap, data.model,
+                                          data.params, horizon=config.horizon)
+    ocp = OCPData(model=data.model, weights=data.weights, stage=stage)
+    feet_next = stage.foot_positions[min(1, config.horizon - 1)]
+    return jax.tree.map(lambda a: a.astype(config.dtype), ocp), feet_next, gait_next
+
+
+@partial(jax.jit, static_argnames="config", donate_argnums=0)
+def _tick(carry_flat: Array, data_flat: Array, x: Array, config: _Config):
+    carry = config.carry.unpack(carry_flat)
+    data = config.data.unpack(data_flat)
+    ocp, feet_next, gait_next = _problem(config, data, x, carry.feet, carry.gait, carry.command)
+    new_state, result = rti.rti_step(ocp, carry.rti, x.astype(config.dtype), config.options)
+    nxt = ControllerCarry(feet=feet_next, gait=gait_next, rti=rti.shift(new_state),
+                          command=carry.command)
+    out = TickOutput(result.trajectory.us[0], result.status, result.stats.iterations)
+    return config.carry.pack(nxt), out
+
+
+@partial(jax.jit, static_argnames="layout", donate_argnums=0)
+def _with_command(carry_flat: Array, command: generator.Command, layout: packing.Layout):
+    return layout.pack(layout.unpack(carry_flat)._replace(command=command))
+
+
+class Controller:
+    """The NMPC of one robot as a real-time controller (module docstring).
+
+    x0, feet0, command, gait_state, heightmap, model, weights, params: as for
+    ``closed_loop.simulate_srbd`` (the reference generator runs in their dtype); ``dtype``: the
+    RTI's (default: that of ``x0``); ``options``: the RTI's.  The first RTI state is
+    ``rti.init_state`` at x0.  ``step`` validates its state (shape and dtype: ValueError) and
+    never raises inside: a failed QP is reported by ``status`` with the previous plan's input.
+    """
+
+    def __init__(self, x0: Array, feet0: Array, command: generator.Command,
+                 gait_state: GaitState, heightmap: Heightmap, model: ModelData,
+                 weights: Weights, params: generator.GeneratorParams, *, horizon: int,
+                 dtype=None, options: rti.RTIOptions = rti.RTIOptions()):
+        x0 = jnp.asarray(x0)
+        validate_state(x0, x0.dtype)
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {horizon}.")
+        self.state_dtype = x0.dtype
+        rti_dtype = jnp.dtype(x0.dtype if dtype is None else dtype)
+        data = ControllerData(heightmap, model, weights, params)
+        data_layout = packing.layout(data)
+        # The first RTI state from the first tick's problem (as simulate_srbd makes it).
+        partial_config = _Config(None, data_layout, horizon, rti_dtype, options)
+        ocp, _, _ = _problem(partial_config, data, x0, feet0, gait_state, command)
+        first = rti.init_state(ocp, x0.astype(rti_dtype))
+        carry = ControllerCarry(jnp.asarray(feet0), gait_state, first, command)
+        self.config = partial_config._replace(carry=packing.layout(carry))
+        self._data = jax.device_put(data_layout.pack(data))
+        self._carry = self.config.carry.pack(carry)
+
+    def step(self, x: Array) -> TickOutput:
+        """One tick at the measured state ``x`` ((12,), the dtype of the constructor's x0)."""
+        x = jnp.asarray(x)
+        validate_state(x, self.state_dtype)
+        self._carry, out = _tick(self._carry, self._data, x, config=self.config)
+        return out
+
+    @property
+    def carry(self) -> ControllerCarry:
+        """The carry the next tick starts from (unpacked; a copy)."""
+        return self.config.carry.unpack(self._carry)
+
+    def set_command(self, command: generator.Command) -> None:
+        """Change the user command from the next tick on (same shapes and dtypes)."""
+        self._carry = _with_command(self._carry, command, layout=self.config.carry)

@@ -1,0 +1,97 @@
+"""The real-time controller: one program per tick on persistent buffers, the same ticks as
+``closed_loop.simulate_srbd``, clear errors, and failure reported by status."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from nmpc_jax import controller, terrain
+from nmpc_jax import ocp as ocp_lib
+from nmpc_jax.closed_loop import simulate_srbd
+from nmpc_jax.reference import gait as gait_lib
+from nmpc_jax.reference import generator
+from nmpc_jax.robot import HYQ_STANDING_HEIGHT, hyq_params
+from nmpc_jax.types import Status
+
+N = 20
+TICKS = 6
+
+
+def _setup(velocity=(0.1, 0.0)):
+    robot = hyq_params()
+    x0 = jnp.zeros(12).at[2].set(HYQ_STANDING_HEIGHT - 0.0275).at[3].set(0.05)
+    return dict(
+        x0=x0, feet0=robot.hip_offsets.at[:, 2].set(0.0),
+        command=generator.make_command(velocity, 0.0),
+        gait_state=gait_lib.initial_state(0.0),
+        heightmap=terrain.flat(x_range=(-1.0, 3.0), y_range=(-1.0, 1.0)),
+        model=ocp_lib.make_model_data(robot, N), weights=ocp_lib.default_weights(N),
+        params=generator.generator_params(gait_lib.trot()),
+    )
+
+
+@pytest.fixture(scope="module")
+def reference_log():
+    """The SRBD closed loop's ticks (each tick's state, force, status, QP iterations)."""
+    sim = jax.jit(simulate_srbd, static_argnames=("horizon", "ticks"))
+    return sim(*_setup().values(), horizon=N, ticks=TICKS)
+
+
+def test_ticks_are_those_of_the_srbd_closed_loop(reference_log):
+    ctrl = controller.Controller(**_setup(), horizon=N)
+    log = reference_log
+    assert np.all(np.asarray(log.status) == Status.SUCCESS)
+    address = ctrl._carry.unsafe_buffer_pointer()
+    for t in range(TICKS):
+        out = ctrl.step(log.states[t])
+        assert int(out.status) == int(log.status[t])
+        assert int(out.qp_iterations) == int(log.stats.iterations[t])
+        np.testing.assert_allclose(out.u0, log.forces[t], rtol=1e-8, atol=1e-7)
+        # The carry is written where it was: the next tick finds its buffers in place.
+        assert ctrl._carry.unsafe_buffer_pointer() == address
+    np.testing.assert_array_equal(ctrl.carry.gait.phase >= 0.0, True)
+
+
+def test_float32_controller_of_a_float64_generator(reference_log):
+    ctrl = controller.Controller(**_setup(), horizon=N, dtype=jnp.float32)
+    for t in range(3):
+        out = ctrl.step(reference_log.states[t])
+        assert out.u0.dtype == jnp.float32
+        assert int(out.status) == Status.SUCCESS
+        np.testing.assert_allclose(out.u0, reference_log.forces[t], rtol=2e-3, atol=0.5)
+
+
+def test_bad_state_is_a_value_error_and_a_nan_state_a_status():
+    setup = _setup()
+    ctrl = controller.Controller(**setup, horizon=N)
+    with pytest.raises(ValueError):
+        ctrl.step(jnp.zeros(11))
+    with pytest.raises(ValueError):
+        ctrl.step(jnp.zeros(12, jnp.float32))
+    with pytest.raises(ValueError):
+        controller.Controller(**setup, horizon=0)
+    good = ctrl.step(setup["x0"])
+    assert int(good.status) == Status.SUCCESS
+    bad = ctrl.step(setup["x0"].at[4].set(jnp.nan))
+    assert int(bad.status) == Status.NONFINITE
+    assert np.all(np.isfinite(np.asarray(bad.u0)))
+    # The tick after keeps working from the kept plan.
+    assert int(ctrl.step(setup["x0"]).status) == Status.SUCCESS
+
+
+def test_set_command_reaches_the_next_tick():
+    setup = _setup()
+    ctrl = controller.Controller(**setup, horizon=N)
+    ctrl.step(setup["x0"])
+    faster = generator.make_command((0.3, 0.0), 0.0)
+    ctrl.set_command(faster)
+    np.testing.assert_array_equal(ctrl.carry.command.velocity, faster.velocity)
+    # The same tick with the old command, from a controller that was never changed.
+    same = controller.Controller(**setup, horizon=N)
+    same.step(setup["x0"])
+    a, b = ctrl.step(setup["x0"]), same.step(setup["x0"])
+    assert int(a.status) == int(b.status) == Status.SUCCESS
+    assert not np.allclose(a.u0, b.u0)
+    with pytest.raises(ValueError):
+        ctrl.set_command(generator.make_command((0.3, 0.0), 0.0, dtype=jnp.float32))
