@@ -139,8 +139,10 @@ def summarize_trace(events: list, steps: int, top: int = 25) -> dict:
     """Kernels by kind (the name without its numeric suffix) in a profiler trace of ``steps``
     calls.  Where the trace has a GPU (a process named ``/device:GPU:...``), its events are the
     kernels, and ``launch_gaps_us_per_step`` sums the idle time between consecutive kernels
-    (gaps under 1 ms: within a call, not between calls); on a CPU, the host's events that are
-    instructions of the compiled program."""
+    (gaps under 1 ms: within a call, not between calls), and the host's time in XLA's CUDA-graph
+    calls: ``graph_update_us_per_step`` (``command_buffer::update``: a graph re-recorded because
+    the addresses of its buffers changed) and ``graph_launch_us_per_step`` (``cuGraphLaunch``);
+    on a CPU, the host's events that are instructions of the compiled program."""
     import collections
     import re
 
@@ -173,6 +175,10 @@ def summarize_trace(events: list, steps: int, top: int = 25) -> dict:
         kernels.sort()
         gaps = [b[0] - (a[0] + a[1]) for a, b in zip(kernels, kernels[1:])]
         out["launch_gaps_us_per_step"] = sum(g for g in gaps if 0 < g < 1000) / steps
+        host = [e for e in events if e.get("ph") == "X" and e["pid"] not in gpus]
+        for key, prefix in (("graph_update_us_per_step", "command_buffer::update"),
+                            ("graph_launch_us_per_step", "cuGraphLaunch")):
+            out[key] = sum(e["dur"] for e in host if e["name"].startswith(prefix)) / steps
     return out
 
 

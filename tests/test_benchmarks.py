@@ -247,3 +247,19 @@ def test_trace_summary_of_a_gpu_run():
     assert affine == 6 * (4 * iterations + 1)
     assert 0 < prof["launch_gaps_us_per_step"] < 10 * prof["kernel_us_per_step_traced"]
     assert sum(k["calls_per_step"] for k in prof["kinds"]) == prof["kernel_calls_per_step"]
+    # Repeated calls on the same buffers: XLA launched its CUDA graphs and never re-recorded one.
+    assert prof["graph_launch_us_per_step"] > 0 and prof["graph_update_us_per_step"] == 0
+
+
+def test_trace_summary_of_closed_loop_ticks():
+    """The committed H100 trace of 3 closed-loop ticks (generator, prepare, feedback, RTI step
+    and plant each called on the buffers the tick made): XLA re-records its CUDA graphs
+    (``command_buffer::update``), host time the repeated calls above never spend."""
+    import gzip
+
+    path = RESULTS / "gpu-h100-2026-12-22-s17-closed-loop-trace-pp.json.gz"
+    with gzip.open(path) as f:
+        prof = phases.summarize_trace(json.load(f)["traceEvents"], steps=3)
+    assert prof["device"] == "gpu"
+    assert prof["graph_update_us_per_step"] > 0.1 * prof["kernel_us_per_step_traced"]
+    assert prof["graph_launch_us_per_step"] > 0

@@ -76,12 +76,10 @@ class IPMOptions:
                             convergence test, each masked once the solve has stopped, so the
                             iterates, status and iteration count are those of 0 (the
                             default).  On a GPU every test of the ``while`` loop copies its
-                            predicate to the host and waits for it: in a trace of one robot's
-                            RTI step on an H100 (session 16) about 0.1 ms from that copy to the
-                            next iteration's first kernel, per test.  2 suits the RTI, whose
-                            warm-started QPs took at least 2 iterations on every tick measured;
-                            each iteration costs one more copy of the loop body in the compiled
-                            program.  No effect on the native kernel.
+                            predicate to the host and waits for it; these iterations save
+                            those copies but make the program's first CUDA graph bigger.  On
+                            an H100 (session 17) 2 made one robot's RTI step 1.20x slower, so
+                            the default is 0.  No effect on the native kernel.
     kernel:                 "auto" (default): where JAX's default backend is the CPU, with
                             ``riccati="sequential"``, the whole solve runs as one native call
                             (``qp.native``: this algorithm in C++, several times faster than
