@@ -286,6 +286,12 @@ class ClosedLoop:
         x0 = self.to_solver(self.x_init)
         return Tick(0, ocp64, ocp, rti.init_state(ocp, x0), x0, self.x_init)
 
+    def warm_tick(self, warmup: int) -> Tick:
+        """The tick after ``warmup`` closed-loop ticks (with its RTI result)."""
+        last = {}
+        self.run(1, warmup=warmup, on_tick=lambda tick, record: last.update(tick=tick))
+        return last["tick"]
+
     def run(self, ticks: int, *, warmup: int = 0,
             on_tick: Callable[[Tick, dict], None] | None = None, progress=None) -> list[dict]:
         """Run warmup + ticks ticks; return one record per tick after the warm-up:

@@ -165,9 +165,7 @@ def run(config: FloorConfig, progress: bool = True) -> dict:
     dtype = common.DTYPES[config.dtype]
     options = config.solver.options()
     loop = common.ClosedLoop(config.N, config.dtype, options)
-    last = {}
-    loop.run(1, warmup=config.warm_ticks, on_tick=lambda tick, record: last.update(tick=tick))
-    tick = last["tick"]
+    tick = loop.warm_tick(config.warm_ticks)
 
     def note(msg):
         if progress:

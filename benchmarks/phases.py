@@ -58,9 +58,7 @@ def run(N: int, dtype: str, repeats: int, warm_ticks: int = 10, solver=None,
     solver = common.SolverConfig() if solver is None else solver
     loop = common.ClosedLoop(N, dtype, solver.options())
     options = loop.options
-    last = {}
-    loop.run(1, warmup=warm_ticks, on_tick=lambda tick, record: last.update(tick=tick))
-    tick = last["tick"]
+    tick = loop.warm_tick(warm_ticks)
     prepared = loop.prepare(tick.ocp, tick.state, options=options)
     _, result = loop.feedback(prepared, tick.x0, options=options)
     qp = prepared.qp._replace(x0=tick.x0 - prepared.linearization.xs[0])

@@ -9,9 +9,7 @@ from nmpc_jax import rti
 
 outdir, ric, tag = sys.argv[1], sys.argv[2], sys.argv[3]
 loop = common.ClosedLoop(50, "float32", common.SolverConfig(riccati=ric).options())
-last = {}
-loop.run(1, warmup=10, on_tick=lambda tick, record: last.update(tick=tick))
-tick = last["tick"]
+tick = loop.warm_tick(10)
 opts = loop.options
 args = (tick.ocp, tick.state, tick.x0)
 print("leaves", [len(jax.tree.leaves(a)) for a in args], {str(a.dtype) for a in jax.tree.leaves(args)})

@@ -9,9 +9,7 @@ from nmpc_jax import packing, rti
 
 outdir, ric, tag = sys.argv[1], sys.argv[2], sys.argv[3]
 loop = common.ClosedLoop(50, "float32", common.SolverConfig(riccati=ric).options())
-last = {}
-loop.run(1, warmup=10, on_tick=lambda tick, record: last.update(tick=tick))
-tick = last["tick"]
+tick = loop.warm_tick(10)
 opts = loop.options
 lay = packing.layout((tick.ocp, tick.state, tick.x0))
 
