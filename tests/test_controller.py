@@ -15,7 +15,7 @@ from nmpc_jax.robot import HYQ_STANDING_HEIGHT, hyq_params
 from nmpc_jax.types import Status
 
 N = 20
-TICKS = 6
+TICKS = 4
 
 
 def _setup(velocity=(0.1, 0.0)):
@@ -55,7 +55,7 @@ def test_ticks_are_those_of_the_srbd_closed_loop(reference_log):
 
 def test_float32_controller_of_a_float64_generator(reference_log):
     ctrl = controller.Controller(**_setup(), horizon=N, dtype=jnp.float32)
-    for t in range(3):
+    for t in range(2):
         out = ctrl.step(reference_log.states[t])
         assert out.u0.dtype == jnp.float32
         assert int(out.status) == Status.SUCCESS

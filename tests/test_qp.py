@@ -246,20 +246,22 @@ def test_input_only_newton_matrix(size):
         assert int(sol.status) == Status.MAX_ITERATIONS
 
 
-@pytest.mark.parametrize("max_iterations", [100, 1], ids=["converged", "capped-at-1"])
-def test_speculative_iterations_change_nothing(max_iterations):
+@pytest.mark.parametrize("max_iterations,ks", [
+    (100, (0, 2)), (1, (0, 2)), pytest.param(100, (0, 7), marks=pytest.mark.slow)],
+    ids=["converged", "capped-at-1", "converged-7"])
+def test_speculative_iterations_change_nothing(max_iterations, ks):
     """Iterations before the loop's first test are masked once the solve stops: XLA's IPM gives
-    the same statuses, iteration counts, residuals and iterates with 0, 2 and 7 of them (the
-    batch's problems take 6, 7 and 10 iterations: some stop inside those 7, some go on in the
-    loop; and above a cap of 1), alone and in a batch whose problems stop at different
-    iterations and in different states (NaN data: NONFINITE at the start)."""
+    the same statuses, iteration counts, residuals and iterates with 0 and k of them, alone and
+    in a batch whose problems stop at different iterations and in different states (NaN data:
+    NONFINITE at the start, inside the k).  The batch's problems take 6, 7 and 10 iterations:
+    with k = 7 (slow) some stop inside those 7 and some go on in the loop; with a cap of 1 the
+    cap stops them all inside."""
     qps = _batch_qps()
     A = np.array(qps[1].A)
     A[3, 0, 0] = np.nan
     qps = [*qps, _modified(qps[1], A=A)]
     batch = _stack(qps)
     runs = {}
-    ks = (0, 2, 7) if max_iterations > 1 else (0, 2)
     for k in ks:
         options = IPMOptions(max_iterations=max_iterations, kernel="xla",
                              speculative_iterations=k)
