@@ -118,7 +118,8 @@ def layout(tree, dtype=None) -> Layout:
     paths = tuple(jax.tree_util.keystr(p) for p, _ in with_paths)
     leaves = [a for _, a in with_paths]
     shapes = tuple(tuple(int(d) for d in jnp.shape(a)) for a in leaves)
-    dtypes = tuple(np.dtype(a.dtype if hasattr(a, "dtype") else jnp.result_type(a)) for a in leaves)
+    dtypes = tuple(np.dtype(a.dtype if hasattr(a, "dtype") else jnp.result_type(a))
+                   for a in leaves)
     if dtype is None:
         floats = [d for d in dtypes if jnp.issubdtype(d, jnp.floating)]
         if floats:

@@ -15,6 +15,7 @@ infeasible constraints) keeps its linearisation point (the shifted previous plan
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -220,7 +221,7 @@ class PackedRTIStep:
 
     For one robot on a GPU, where each input buffer of a call costs time before the program
     starts: ``step(pack(ocp, state, x0))`` is ``rti_step``'s computation with one input buffer
-    and one output buffer instead of 27 and 23.  ``pack`` and ``unpack`` are pure and also work
+    and one output buffer instead of 27 and 19.  ``pack`` and ``unpack`` are pure and also work
     inside the caller's own jitted code (fusing ``pack`` with the program that makes the
     inputs, such as the reference generator, moves the per-buffer cost there out of the tick).
     The layouts are those of the example arguments; other shapes or dtypes are a ValueError.
@@ -237,17 +238,24 @@ class PackedRTIStep:
         self.inputs = packing.layout((ocp, state, x0))
         self.outputs = packing.layout(
             jax.eval_shape(lambda *a: rti_step(*a, options=options), ocp, state, x0))
-        self.step = jax.jit(self._step)
 
-    def _step(self, flat: Array) -> Array:
-        ocp, state, x0 = self.inputs.unpack(flat)
-        return self.outputs.pack(rti_step(ocp, state, x0, self.options))
+    def step(self, flat: Array) -> Array:
+        """The packed outputs of ``rti_step`` on the packed inputs ``flat`` (jitted; the
+        program is shared by steps of equal layouts and options)."""
+        return _packed_step(flat, self.inputs, self.outputs, self.options)
 
     def pack(self, ocp: OCPData, state: RTIState, x0: Array) -> Array:
         return self.inputs.pack((ocp, state, x0))
 
     def unpack(self, flat: Array) -> tuple[RTIState, RTIResult]:
         return self.outputs.unpack(flat)
+
+
+@partial(jax.jit, static_argnums=(1, 2, 3))
+def _packed_step(flat: Array, inputs: packing.Layout, outputs: packing.Layout,
+                 options: RTIOptions) -> Array:
+    ocp, state, x0 = inputs.unpack(flat)
+    return outputs.pack(rti_step(ocp, state, x0, options))
 
 
 def solve_sqp(
