@@ -1,0 +1,50 @@
+"""Trace the controller's ticks in the latency loop and sum XLA's CUDA-graph updates inside
+them: python -m benchmarks.experiments.controller_trace OUTDIR RICCATI [TICKS].
+
+Prints, per traced ``Controller.step`` call, its host time and the host time of the
+``command_buffer::update`` events inside it (graphs re-recorded because buffer addresses moved),
+and keeps the trace in OUTDIR."""
+import glob
+import gzip
+import json
+import os
+import shutil
+import sys
+import tempfile
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+from benchmarks import common  # noqa: E402
+from nmpc_jax import controller  # noqa: E402
+
+outdir, ric = sys.argv[1], sys.argv[2]
+ticks = int(sys.argv[3]) if len(sys.argv) > 3 else 5
+loop = common.ClosedLoop(50, "float32", common.SolverConfig(riccati=ric).options())
+ctrl = controller.Controller(loop.x_init, loop.feet_init, loop.command, loop.gait_init,
+                             loop.ground, loop.model, loop.weights, loop.params, horizon=50,
+                             dtype=loop.dtype, options=loop.options)
+
+
+def on_tick(tick, record):
+    record["out"] = ctrl.step(tick.x0_64)
+
+
+loop.run(5, warmup=10, on_tick=on_tick)
+with tempfile.TemporaryDirectory() as tmp:
+    with jax.profiler.trace(tmp):
+        records = loop.run(ticks, on_tick=on_tick)
+    path = glob.glob(os.path.join(tmp, "**", "*.trace.json.gz"), recursive=True)[0]
+    shutil.copy(path, os.path.join(outdir, f"controller-trace-{ric}.json.gz"))
+    with gzip.open(path) as f:
+        events = [e for e in json.load(f)["traceEvents"] if e.get("ph") == "X"]
+calls = []  # the outermost PjitFunction(_tick) events (the name is nested in itself)
+for e in sorted((e for e in events if e["name"].startswith("PjitFunction(_tick")),
+                key=lambda e: e["ts"]):
+    if not calls or e["ts"] > calls[-1]["ts"] + calls[-1]["dur"]:
+        calls.append(e)
+updates = [e for e in events if e["name"].startswith("command_buffer::update")]
+for c in calls:
+    inside = sum(u["dur"] for u in updates if c["ts"] <= u["ts"] <= c["ts"] + c["dur"])
+    print(f"controller tick: {c['dur']:8.1f} us host, graph updates inside {inside:8.1f} us")
+print("ticks", [(int(r["out"].qp_iterations), int(r["out"].status)) for r in records])
