@@ -26,9 +26,9 @@ import jax
 import numpy as np
 
 from benchmarks import common
+from benchmarks.progress import Progress
 from nmpc_jax import controller as controller_lib
 from nmpc_jax import rti
-from benchmarks.progress import Progress
 
 
 @dataclasses.dataclass(frozen=True)

@@ -43,6 +43,17 @@ class SRBDLog(NamedTuple):
     plans: Array | None
 
 
+def tick_problem(x: Array, feet: Array, gait: GaitState, command: generator.Command,
+                 heightmap: Heightmap, model: ModelData, weights: Weights,
+                 params: generator.GeneratorParams, *, horizon: int):
+    """One tick's OCP from the reference generator, the next tick's feet (the plan's stage-1
+    footholds) and gait state."""
+    stage, gait_next = generator.generate(x, feet, command, gait, heightmap, model, params,
+                                          horizon=horizon)
+    ocp = OCPData(model=model, weights=weights, stage=stage)
+    return ocp, stage.foot_positions[min(1, horizon - 1)], gait_next
+
+
 class SRBDLoopState(NamedTuple):
     x: Array
     feet: Array
@@ -77,17 +88,15 @@ def simulate_srbd(
         raise ValueError(f"ticks must be >= 1, got {ticks}.")
 
     def make_problem(x, feet, gait):
-        stage, gait_next = generator.generate(
-            x, feet, command, gait, heightmap, model, params, horizon=horizon
-        )
-        return OCPData(model=model, weights=weights, stage=stage), gait_next
+        return tick_problem(x, feet, gait, command, heightmap, model, weights, params,
+                            horizon=horizon)
 
-    ocp0, _ = make_problem(x0, feet0, gait_state)
+    ocp0, _, _ = make_problem(x0, feet0, gait_state)
     first = rti.init_state(ocp0, x0)
     stage0_model = jax.tree.map(lambda a: a[0], model)
 
     def tick(carry: SRBDLoopState, _):
-        ocp, gait_next = make_problem(carry.x, carry.feet, carry.gait)
+        ocp, feet_next, gait_next = make_problem(carry.x, carry.feet, carry.gait)
         rti_state, result = rti.rti_step(ocp, carry.rti, carry.x, options)
         stage0 = jax.tree.map(lambda a: a[0], ocp_lib.stage_slices(ocp)[2])
         u0 = result.trajectory.us[0]
@@ -96,10 +105,7 @@ def simulate_srbd(
         )
         log = (carry.x, u0, stage0.contact_flags, stage0.foot_positions, result.status,
                result.stats, result.trajectory.xs if keep_plans else None)
-        nxt = SRBDLoopState(
-            x=x_next, feet=ocp.stage.foot_positions[min(1, horizon - 1)], gait=gait_next,
-            rti=rti.shift(rti_state),
-        )
+        nxt = SRBDLoopState(x=x_next, feet=feet_next, gait=gait_next, rti=rti.shift(rti_state))
         return nxt, log
 
     init = SRBDLoopState(x=x0, feet=feet0, gait=gait_state, rti=first)

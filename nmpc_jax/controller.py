@@ -23,11 +23,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from nmpc_jax import packing, rti
+from nmpc_jax import closed_loop, packing, rti
 from nmpc_jax.reference import generator
 from nmpc_jax.reference.gait import GaitState
 from nmpc_jax.terrain import Heightmap
-from nmpc_jax.types import Array, ModelData, OCPData, Weights
+from nmpc_jax.types import Array, ModelData, Weights
 from nmpc_jax.validation import validate_state
 
 
@@ -69,20 +69,20 @@ class _Config(NamedTuple):
     options: rti.RTIOptions
 
 
-def _problem(config: _Config, data: ControllerData, x, feet, gait, command):
-    """The tick's OCP in the RTI dtype, the next tick's feet and gait state."""
-    stage, gait_next = generator.generate(x, feet, command, gait, data.heightmap, data.model,
-                                          data.params, horizon=config.horizon)
-    ocp = OCPData(model=data.model, weights=data.weights, stage=stage)
-    feet_next = stage.foot_positions[min(1, config.horizon - 1)]
-    return jax.tree.map(lambda a: a.astype(config.dtype), ocp), feet_next, gait_next
+def _problem(data: ControllerData, x, feet, gait, command, horizon: int, dtype):
+    """``closed_loop.tick_problem`` with the OCP cast to the RTI dtype."""
+    ocp, feet_next, gait_next = closed_loop.tick_problem(
+        x, feet, gait, command, data.heightmap, data.model, data.weights, data.params,
+        horizon=horizon)
+    return jax.tree.map(lambda a: a.astype(dtype), ocp), feet_next, gait_next
 
 
 @partial(jax.jit, static_argnames="config", donate_argnums=0)
 def _tick(carry_flat: Array, data_flat: Array, x: Array, config: _Config):
     carry = config.carry.unpack(carry_flat)
     data = config.data.unpack(data_flat)
-    ocp, feet_next, gait_next = _problem(config, data, x, carry.feet, carry.gait, carry.command)
+    ocp, feet_next, gait_next = _problem(data, x, carry.feet, carry.gait, carry.command,
+                                         config.horizon, config.dtype)
     new_state, result = rti.rti_step(ocp, carry.rti, x.astype(config.dtype), config.options)
     nxt = ControllerCarry(feet=feet_next, gait=gait_next, rti=rti.shift(new_state),
                           command=carry.command)
@@ -116,14 +116,13 @@ class Controller:
         self.state_dtype = x0.dtype
         rti_dtype = jnp.dtype(x0.dtype if dtype is None else dtype)
         data = ControllerData(heightmap, model, weights, params)
-        data_layout = packing.layout(data)
         # The first RTI state from the first tick's problem (as simulate_srbd makes it).
-        partial_config = _Config(None, data_layout, horizon, rti_dtype, options)
-        ocp, _, _ = _problem(partial_config, data, x0, feet0, gait_state, command)
+        ocp, _, _ = _problem(data, x0, feet0, gait_state, command, horizon, rti_dtype)
         first = rti.init_state(ocp, x0.astype(rti_dtype))
         carry = ControllerCarry(jnp.asarray(feet0), gait_state, first, command)
-        self.config = partial_config._replace(carry=packing.layout(carry))
-        self._data = jax.device_put(data_layout.pack(data))
+        self.config = _Config(packing.layout(carry), packing.layout(data), horizon, rti_dtype,
+                              options)
+        self._data = jax.device_put(self.config.data.pack(data))
         self._carry = self.config.carry.pack(carry)
 
     def step(self, x: Array) -> TickOutput:
