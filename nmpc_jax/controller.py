@@ -1,27 +1,36 @@
 """One robot's NMPC tick as one program on persistent device buffers: the real-time controller.
 
 Each tick, ``Controller.step(x)`` runs the reference generator and one RTI step (the tick of
-``closed_loop.simulate_srbd``, without the plant) as a single jitted call with three inputs: the
-measured state, the problem data in one constant buffer, and the controller's carry (feet, gait
-phase, RTI state, command) in one buffer donated to the call, so the new carry is written where
-the old one was.  It returns the force to apply for this sampling period (the plan's first
-input), the RTI status and the QP iteration count.
+``closed_loop.simulate_srbd``, without the plant) as a single jitted call.  It returns, on the
+host, the force to apply for this sampling period (the plan's first input), the RTI status and
+the QP iteration count.
 
-Why: on a GPU a call's cost depends on its buffers as much as on its kernels.  Each input buffer
-freshly made by another program costs time before the program starts, and XLA updates a
-program's CUDA graphs whenever the addresses of the buffers its kernels touch change (session 17,
-benchmarks/README: about 1 ms of graph updates in a traced closed-loop RTI step on an H100,
-which warm repeats on the same buffers do not pay).  Here the data and the carry keep their
-addresses from tick to tick.  On a CPU it is the same computation.
+Every buffer the tick's program touches keeps its address from tick to tick:
+
+- the problem data lie in one constant buffer;
+- the carry (feet, gait phase, RTI state, command) lies in one buffer donated to the call, so
+  the new carry is written where the old one was;
+- the measured state is first copied into a kept input buffer (a one-copy program on a donated
+  buffer), and the tick reads it there;
+- the tick writes its output (u0, status, iterations) into a kept, donated output buffer, which
+  ``step`` reads back.
+
+Why: on a GPU a call's cost depends on its buffers as much as on its kernels.  XLA updates a
+program's CUDA graphs whenever the addresses of the buffers its kernels touch change
+(benchmarks/README, sessions 17-18: about 0.5 ms of graph updates per controller tick on an
+H100 when the state and the outputs were fresh buffers each tick).  On a CPU it is the same
+computation.
 """
 
 from __future__ import annotations
 
+import functools
 from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from nmpc_jax import closed_loop, packing, rti
 from nmpc_jax.reference import generator
@@ -52,7 +61,8 @@ class ControllerCarry(NamedTuple):
 
 class TickOutput(NamedTuple):
     """u0: the forces to apply (the plan's first input, (12,) in the solver dtype); status: the
-    RTI status; qp_iterations: the IPM iterations of the tick."""
+    RTI status; qp_iterations: the IPM iterations of the tick.  ``Controller.step`` returns
+    them as numpy values."""
 
     u0: Array
     status: Array
@@ -77,8 +87,12 @@ def _problem(data: ControllerData, x, feet, gait, command, horizon: int, dtype):
     return jax.tree.map(lambda a: a.astype(dtype), ocp), feet_next, gait_next
 
 
-@partial(jax.jit, static_argnames="config", donate_argnums=0)
-def _tick(carry_flat: Array, data_flat: Array, x: Array, config: _Config):
+# The output buffer: u0 (12,), then the status and the iteration count as exact small floats.
+_OUT_SIZE = 14
+
+
+def _tick(carry_flat: Array, out_flat: Array, data_flat: Array, x: Array, config: _Config):
+    del out_flat  # donated: the new output is written where the old one was
     carry = config.carry.unpack(carry_flat)
     data = config.data.unpack(data_flat)
     ocp, feet_next, gait_next = _problem(data, x, carry.feet, carry.gait, carry.command,
@@ -86,8 +100,22 @@ def _tick(carry_flat: Array, data_flat: Array, x: Array, config: _Config):
     new_state, result = rti.rti_step(ocp, carry.rti, x.astype(config.dtype), config.options)
     nxt = ControllerCarry(feet=feet_next, gait=gait_next, rti=rti.shift(new_state),
                           command=carry.command)
-    out = TickOutput(result.trajectory.us[0], result.status, result.stats.iterations)
+    counts = jnp.stack([result.status, result.stats.iterations]).astype(config.dtype)
+    out = jnp.concatenate([result.trajectory.us[0], counts])
     return config.carry.pack(nxt), out
+
+
+@functools.lru_cache(maxsize=None)
+def _tick_program(config: _Config):
+    """The jitted tick of one config, shared by the controllers of equal configs (built once
+    per controller, so a tick does not hash its static config again)."""
+    return jax.jit(partial(_tick, config=config), donate_argnums=(0, 1), keep_unused=True)
+
+
+@partial(jax.jit, donate_argnums=0)
+def _stage(kept: Array, x: Array) -> Array:
+    """x copied into the kept input buffer (donated, so the copy lands where it was)."""
+    return kept.at[:].set(x)
 
 
 @partial(jax.jit, static_argnames="layout", donate_argnums=0)
@@ -124,13 +152,19 @@ class Controller:
                               options)
         self._data = jax.device_put(self.config.data.pack(data))
         self._carry = self.config.carry.pack(carry)
+        self._tick = _tick_program(self.config)
+        self._input = jnp.zeros_like(x0)
+        self._out = jnp.zeros((_OUT_SIZE,), rti_dtype)
 
     def step(self, x: Array) -> TickOutput:
-        """One tick at the measured state ``x`` ((12,), the dtype of the constructor's x0)."""
+        """One tick at the measured state ``x`` ((12,), the dtype of the constructor's x0);
+        waits for the tick and returns its output on the host (numpy)."""
         x = jnp.asarray(x)
         validate_state(x, self.state_dtype)
-        self._carry, out = _tick(self._carry, self._data, x, config=self.config)
-        return out
+        self._input = _stage(self._input, x)
+        self._carry, self._out = self._tick(self._carry, self._out, self._data, self._input)
+        host = np.array(self._out, copy=True)  # a copy: the buffer is donated next tick
+        return TickOutput(host[:12], np.int32(host[12]), np.int32(host[13]))
 
     @property
     def carry(self) -> ControllerCarry:

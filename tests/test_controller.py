@@ -42,14 +42,23 @@ def test_ticks_are_those_of_the_srbd_closed_loop(reference_log):
     ctrl = controller.Controller(**_setup(), horizon=N)
     log = reference_log
     assert np.all(np.asarray(log.status) == Status.SUCCESS)
-    address = ctrl._carry.unsafe_buffer_pointer()
+    def addresses():
+        return [b.unsafe_buffer_pointer() for b in (ctrl._carry, ctrl._input, ctrl._out,
+                                                     ctrl._data)]
+
+    first, outs = addresses(), []
     for t in range(TICKS):
         out = ctrl.step(log.states[t])
+        outs.append(out)
+        assert isinstance(out.u0, np.ndarray)
         assert int(out.status) == int(log.status[t])
         assert int(out.qp_iterations) == int(log.stats.iterations[t])
         np.testing.assert_allclose(out.u0, log.forces[t], rtol=1e-8, atol=1e-7)
-        # The carry is written where it was: the next tick finds its buffers in place.
-        assert ctrl._carry.unsafe_buffer_pointer() == address
+        # Every buffer of the tick stays where it was: the next tick finds them in place.
+        assert addresses() == first
+    # Earlier outputs are the host's own copies, not views of the reused output buffer.
+    for t, out in enumerate(outs):
+        np.testing.assert_allclose(out.u0, log.forces[t], rtol=1e-8, atol=1e-7)
     np.testing.assert_array_equal(ctrl.carry.gait.phase >= 0.0, True)
 
 

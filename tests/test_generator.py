@@ -17,6 +17,7 @@ from nmpc_jax.reference.generator import (
     generate,
     generator_params,
     make_command,
+    state_reference,
     update_disturbance,
     with_external_force,
 )
@@ -89,6 +90,27 @@ def test_yaw_rate_rotates_yaw_and_velocity_together(setup):
         [math.sin(psi0 + rel + yaw_rate * t_end) - math.sin(psi0 + rel),
          -math.cos(psi0 + rel + yaw_rate * t_end) + math.cos(psi0 + rel)])
     assert np.linalg.norm(x_ref[-1, 0:2] - arc) < speed * yaw_rate * DT * t_end
+
+
+def test_state_reference_on_uneven_sampling_times():
+    # Eq. (10)'s explicit Euler on random stage times and a random state, against a numpy loop.
+    rng = np.random.default_rng(7)
+    dt = rng.uniform(0.01, 0.08, size=N)
+    x0 = rng.normal(size=12)
+    velocity, yaw_rate = rng.normal(size=2), float(rng.normal())
+    x_ref = np.asarray(jax.jit(state_reference)(jnp.asarray(x0),
+                                                make_command(velocity, yaw_rate), jnp.asarray(dt)))
+    p, psi = x0[:2].copy(), x0[8]
+    for k in range(N + 1):
+        v = np.array([math.cos(psi) * velocity[0] - math.sin(psi) * velocity[1],
+                      math.sin(psi) * velocity[0] + math.cos(psi) * velocity[1]])
+        np.testing.assert_allclose(x_ref[k, 0:2], p, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(x_ref[k, 3:5], v, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(x_ref[k, 8], psi, rtol=0, atol=1e-12)
+        if k < N:
+            p, psi = p + dt[k] * v, psi + dt[k] * yaw_rate
+    np.testing.assert_allclose(x_ref[:, 2], x0[2])
+    np.testing.assert_allclose(x_ref[:, 11], yaw_rate)
 
 
 def test_forces_contacts_and_ocp_defaults(setup):

@@ -1,5 +1,5 @@
 """Trace the controller's ticks in the latency loop and sum XLA's CUDA-graph updates inside
-them: python -m benchmarks.experiments.controller_trace OUTDIR RICCATI [TICKS].
+them: python -m benchmarks.experiments.controller_trace OUTDIR RICCATI [TICKS [TAG]].
 
 Prints, per traced ``Controller.step`` call, its host time and the host time of the
 ``command_buffer::update`` events inside it (graphs re-recorded because buffer addresses moved),
@@ -20,6 +20,7 @@ from nmpc_jax import controller  # noqa: E402
 
 outdir, ric = sys.argv[1], sys.argv[2]
 ticks = int(sys.argv[3]) if len(sys.argv) > 3 else 5
+tag = f"-{sys.argv[4]}" if len(sys.argv) > 4 else ""
 loop = common.ClosedLoop(50, "float32", common.SolverConfig(riccati=ric).options())
 ctrl = controller.Controller(loop.x_init, loop.feet_init, loop.command, loop.gait_init,
                              loop.ground, loop.model, loop.weights, loop.params, horizon=50,
@@ -35,11 +36,12 @@ with tempfile.TemporaryDirectory() as tmp:
     with jax.profiler.trace(tmp):
         records = loop.run(ticks, on_tick=on_tick)
     path = glob.glob(os.path.join(tmp, "**", "*.trace.json.gz"), recursive=True)[0]
-    shutil.copy(path, os.path.join(outdir, f"controller-trace-{ric}.json.gz"))
+    shutil.copy(path, os.path.join(outdir, f"controller-trace-{ric}{tag}.json.gz"))
     with gzip.open(path) as f:
         events = [e for e in json.load(f)["traceEvents"] if e.get("ph") == "X"]
 calls = []  # the outermost PjitFunction(_tick) events (the name is nested in itself)
-for e in sorted((e for e in events if e["name"].startswith("PjitFunction(_tick")),
+for e in sorted((e for e in events if e["name"].startswith("PjitFunction(")
+                 and "_tick" in e["name"]),
                 key=lambda e: e["ts"]):
     if not calls or e["ts"] > calls[-1]["ts"] + calls[-1]["dur"]:
         calls.append(e)

@@ -312,18 +312,18 @@ def state_reference(x: Array, command: Command, dt: Array) -> Array:
     dtype = x.dtype
     omega = jnp.stack([jnp.zeros_like(command.yaw_rate), jnp.zeros_like(command.yaw_rate),
                        command.yaw_rate])
-
-    def euler_step(carry, dt_k):
-        p_xy, yaw = carry
-        c, s = jnp.cos(yaw), jnp.sin(yaw)
-        v_xy = jnp.stack([c * command.velocity[0] - s * command.velocity[1],
-                          s * command.velocity[0] + c * command.velocity[1]])
-        euler = jnp.stack([jnp.zeros_like(yaw), jnp.zeros_like(yaw), yaw])
-        yaw_rate = euler_rates_from_world_omega(euler, omega)[2]
-        return (p_xy + dt_k * v_xy, yaw + dt_k * yaw_rate), (p_xy, yaw, v_xy)
-
-    # One scan step per sample 0..N; the step taken after sample N is not used.
-    _, (p_xy, yaw, v_xy) = jax.lax.scan(euler_step, (x[0:2], x[8]), jnp.concatenate([dt, dt[-1:]]))
+    # Explicit Euler, psi_{k+1} = psi_k + dt_k psi_dot and p_{k+1} = p_k + dt_k R_z(psi_k) v_usr,
+    # as prefix sums rather than a scan of N steps (on a GPU a scan is N dependent launches).
+    # With roll = pitch = 0 the Euler rate psi_dot = E^{-1} omega does not depend on psi.
+    yaw_rate = euler_rates_from_world_omega(jnp.stack([jnp.zeros_like(x[8]),
+                                                       jnp.zeros_like(x[8]), x[8]]), omega)[2]
+    zero = jnp.zeros((1,), dtype)
+    yaw = x[8] + jnp.concatenate([zero, jnp.cumsum(dt * yaw_rate)])
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    v_xy = jnp.stack([c * command.velocity[0] - s * command.velocity[1],
+                      s * command.velocity[0] + c * command.velocity[1]], axis=-1)
+    p_xy = x[0:2] + jnp.concatenate([jnp.zeros((1, 2), dtype),
+                                     jnp.cumsum(dt[:, None] * v_xy[:-1], axis=0)])
     n1 = dt.shape[0] + 1
     zeros = jnp.zeros((n1,), dtype)
     return jnp.stack(
