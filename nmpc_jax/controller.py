@@ -159,9 +159,11 @@ class Controller:
     def step(self, x: Array) -> TickOutput:
         """One tick at the measured state ``x`` ((12,), the dtype of the constructor's x0);
         waits for the tick and returns its output on the host (numpy)."""
-        x = jnp.asarray(x)
-        validate_state(x, self.state_dtype)
-        self._input = _stage(self._input, x)
+        if not isinstance(x, (np.ndarray, jax.Array)):
+            x = np.asarray(x)
+        if x.shape != (12,) or x.dtype != self.state_dtype:  # the checks, off the fast path
+            validate_state(x, self.state_dtype)
+        self._input = _stage(self._input, x)  # a numpy state goes to the device here
         self._carry, self._out = self._tick(self._carry, self._out, self._data, self._input)
         host = np.array(self._out, copy=True)  # a copy: the buffer is donated next tick
         return TickOutput(host[:12], np.int32(host[12]), np.int32(host[13]))
