@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nmpc_jax import controller as controller_lib
 from nmpc_jax import ocp as ocp_lib
 from nmpc_jax import rti, terrain
 from nmpc_jax.qp import IPMOptions
@@ -285,6 +286,13 @@ class ClosedLoop:
         ocp = self.to_solver(ocp64)
         x0 = self.to_solver(self.x_init)
         return Tick(0, ocp64, ocp, rti.init_state(ocp, x0), x0, self.x_init)
+
+    def controller(self) -> controller_lib.Controller:
+        """A ``controller.Controller`` of this scenario, at its first state (the loop's RTI dtype
+        and options), to run in lockstep with the loop."""
+        return controller_lib.Controller(
+            self.x_init, self.feet_init, self.command, self.gait_init, self.ground, self.model,
+            self.weights, self.params, horizon=self.N, dtype=self.dtype, options=self.options)
 
     def warm_tick(self, warmup: int) -> Tick:
         """The tick after ``warmup`` closed-loop ticks (with its RTI result)."""

@@ -27,7 +27,6 @@ import numpy as np
 
 from benchmarks import common
 from benchmarks.progress import Progress
-from nmpc_jax import controller as controller_lib
 from nmpc_jax import rti
 
 
@@ -56,9 +55,7 @@ def run_one(N: int, dtype: str, config: LatencyConfig, progress: bool = True) ->
     packed = {}
     ctrl = None
     if config.controller:
-        ctrl = controller_lib.Controller(
-            loop.x_init, loop.feet_init, loop.command, loop.gait_init, loop.ground, loop.model,
-            loop.weights, loop.params, horizon=N, dtype=loop.dtype, options=options)
+        ctrl = loop.controller()
 
     def on_tick(tick: common.Tick, record: dict) -> None:
         if ctrl is not None:

@@ -42,6 +42,7 @@ def test_ticks_are_those_of_the_srbd_closed_loop(reference_log):
     ctrl = controller.Controller(**_setup(), horizon=N)
     log = reference_log
     assert np.all(np.asarray(log.status) == Status.SUCCESS)
+
     def addresses():
         return [b.unsafe_buffer_pointer() for b in (ctrl._carry, ctrl._input, ctrl._out,
                                                      ctrl._data)]

@@ -1,6 +1,7 @@
 """Untraced split of ``Controller.step`` in the latency loop, per tick: the state's check, the
-host time of the staging call, the host time of the tick's dispatch (it returns before the card is done), the
-wait until the output is ready, and the read-back:
+host time of the staging call, the host time of the tick's dispatch (it returns once the host
+has launched the last graph, after the IPM loop's predicate copies), the wait until the output
+is ready, and the read-back:
 python -m benchmarks.experiments.controller_phases RICCATI [TICKS] [JSON]."""
 import json
 import sys
@@ -16,9 +17,7 @@ from nmpc_jax import controller  # noqa: E402
 ric = sys.argv[1]
 ticks = int(sys.argv[2]) if len(sys.argv) > 2 else 100
 loop = common.ClosedLoop(50, "float32", common.SolverConfig(riccati=ric).options())
-ctrl = controller.Controller(loop.x_init, loop.feet_init, loop.command, loop.gait_init,
-                             loop.ground, loop.model, loop.weights, loop.params, horizon=50,
-                             dtype=loop.dtype, options=loop.options)
+ctrl = loop.controller()
 keys = ("check", "stage", "dispatch", "wait", "readback", "total")
 
 

@@ -19,15 +19,7 @@ from nmpc_jax import controller  # noqa: E402
 ric = sys.argv[1]
 ticks = int(sys.argv[2]) if len(sys.argv) > 2 else 60
 loop = common.ClosedLoop(50, "float32", common.SolverConfig(riccati=ric).options())
-
-
-def make():
-    return controller.Controller(loop.x_init, loop.feet_init, loop.command, loop.gait_init,
-                                 loop.ground, loop.model, loop.weights, loop.params, horizon=50,
-                                 dtype=loop.dtype, options=loop.options)
-
-
-ctrls = {"kept": make(), "async": make(), "pinned": make()}
+ctrls = {"kept": loop.controller(), "async": loop.controller(), "pinned": loop.controller()}
 dev = jax.devices()[0]
 pinned = ctrls["pinned"]
 pinned._tick = jax.jit(partial(controller._tick, config=pinned.config), donate_argnums=0,
@@ -51,14 +43,11 @@ def step(name, c, x):
 
 try:  # pinned host outputs need a backend that places them (CUDA: yes; CPU: no)
     step("pinned", pinned, loop.x_init)
+    ctrls["pinned"] = loop.controller()  # a fresh carry for the loop, the same program
+    ctrls["pinned"]._tick = pinned._tick
 except Exception as e:  # noqa: BLE001 - reported, and the variant left out
     print("pinned variant left out:", type(e).__name__, str(e).splitlines()[0])
     del ctrls["pinned"]
-ctrls["pinned"] = make() if "pinned" in ctrls else None
-if ctrls["pinned"] is None:
-    del ctrls["pinned"]
-else:
-    ctrls["pinned"]._tick = pinned._tick
 
 
 def on_tick(tick, record):

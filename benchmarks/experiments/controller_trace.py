@@ -16,15 +16,12 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 from benchmarks import common  # noqa: E402
-from nmpc_jax import controller  # noqa: E402
 
 outdir, ric = sys.argv[1], sys.argv[2]
 ticks = int(sys.argv[3]) if len(sys.argv) > 3 else 5
 tag = f"-{sys.argv[4]}" if len(sys.argv) > 4 else ""
 loop = common.ClosedLoop(50, "float32", common.SolverConfig(riccati=ric).options())
-ctrl = controller.Controller(loop.x_init, loop.feet_init, loop.command, loop.gait_init,
-                             loop.ground, loop.model, loop.weights, loop.params, horizon=50,
-                             dtype=loop.dtype, options=loop.options)
+ctrl = loop.controller()
 
 
 def on_tick(tick, record):
