@@ -15,12 +15,15 @@ that makes the inputs).  Its status and QP iterations are checked against the ti
 
 ``controller`` also runs, in lockstep with the loop, a ``controller.Controller`` fed each tick's
 state: the reference generator and the RTI step as one program on persistent (donated)
-buffers, the call a deployed controller makes (``controller_tick_us``: generator included).
-Its status and QP iterations are checked against the loop's (``controller_mismatches``)."""
+buffers, the call a deployed controller makes (``controller_tick_us``: generator and the
+read-back of its output to the host included; ``controller_ready_us``: until the output is on
+the device, before the read-back).  Its status and QP iterations are checked against the
+loop's (``controller_mismatches``)."""
 
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import jax
 import numpy as np
@@ -59,7 +62,13 @@ def run_one(N: int, dtype: str, config: LatencyConfig, progress: bool = True) ->
 
     def on_tick(tick: common.Tick, record: dict) -> None:
         if ctrl is not None:
-            out, record["controller_tick_s"] = common.timed(ctrl.step, tick.x0_64)
+            t0 = time.perf_counter()
+            ctrl.dispatch(tick.x0_64)
+            ctrl.ready()
+            t1 = time.perf_counter()
+            out = ctrl.result()
+            record["controller_tick_s"] = time.perf_counter() - t0
+            record["controller_ready_s"] = t1 - t0
             record["controller_mismatch"] = int(
                 int(out.status) != record["status"]
                 or int(out.qp_iterations) != record["qp_iterations"])
@@ -113,8 +122,9 @@ def run_one(N: int, dtype: str, config: LatencyConfig, progress: bool = True) ->
         raw += ["rti_step_packed_s", "pack_s"]
     if config.controller:
         out["controller_tick_us"] = common.summarize(col("controller_tick_s"), 1e6)
+        out["controller_ready_us"] = common.summarize(col("controller_ready_s"), 1e6)
         out["controller_mismatches"] = int(np.sum(col("controller_mismatch")))
-        raw.append("controller_tick_s")
+        raw += ["controller_tick_s", "controller_ready_s"]
     if config.sqp:
         raw += ["sqp_s", "sqp_iterations", "sqp_qp_iterations"]
     out["per_tick"] = {key: col(key) for key in raw}
@@ -149,7 +159,9 @@ def print_report(report: dict) -> None:
             p, c = r.get("rti_step_packed_us", {}), r.get("controller_tick_us", {})
             packed.append([r["N"], r["dtype"], r["rti_step_us"]["median"], p.get("median"),
                            r.get("pack_us", {}).get("median"), r.get("packed_mismatches"),
-                           c.get("median"), c.get("min"), r.get("controller_mismatches")])
+                           c.get("median"), c.get("min"),
+                           r.get("controller_ready_us", {}).get("median"),
+                           r.get("controller_mismatches")])
         if "rti_step_warm_us" in r:
             warm.append([r["N"], r["dtype"], r["rti_step_us"]["median"],
                          r["rti_step_warm_us"]["median"], r["rti_step_over_warm"]["median"]])
@@ -164,7 +176,7 @@ def print_report(report: dict) -> None:
             "RTI step with packed buffers, and the controller's tick (generator + RTI step, "
             "one program on persistent buffers; us, medians over the ticks)",
             ["N", "dtype", "rti_step", "packed step", "pack (apart)", "mismatches",
-             "controller tick", "tick min", "mismatches"], packed)
+             "controller tick", "tick min", "ready on device", "mismatches"], packed)
     if warm:
         common.print_table(
             "closed-loop RTI step against its warm repeats (us; medians over the ticks)",

@@ -69,8 +69,11 @@ def _latency(r: dict) -> list[str]:
                           f"{_f(packed['max'])}), pack apart {_f(x['pack_us']['median'])}")
         tick = x.get("controller_tick_us")
         if tick:
-            warm_cell += (f"; controller tick (generator + RTI) {_f(tick['median'])} "
+            warm_cell += (f"; controller tick (generator + RTI + read-back) {_f(tick['median'])} "
                           f"({_f(tick['min'])}–{_f(tick['max'])})")
+            ready = x.get("controller_ready_us")  # absent in files before session 18
+            if ready:
+                warm_cell += f", ready on the device {_f(ready['median'])}"
         sqp = x.get("sqp_us")
         sqp_cell = "–" if not sqp else (f"{_f(sqp['median'])} ({_f(sqp['min'])}–"
                                         f"{_f(sqp['max'])})")

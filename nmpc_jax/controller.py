@@ -129,8 +129,10 @@ class Controller:
     x0, feet0, command, gait_state, heightmap, model, weights, params: as for
     ``closed_loop.simulate_srbd`` (the reference generator runs in their dtype); ``dtype``: the
     RTI's (default: that of ``x0``); ``options``: the RTI's.  The first RTI state is
-    ``rti.init_state`` at x0.  ``step`` validates its state (shape and dtype: ValueError) and
-    never raises inside: a failed QP is reported by ``status`` with the previous plan's input.
+    ``rti.init_state`` at x0.  ``step(x)`` is ``dispatch(x)`` then ``result()``; a caller with
+    other work in the period dispatches, works, then collects.  ``dispatch`` validates its state
+    (shape and dtype: ValueError) and the tick never raises inside: a failed QP is reported by
+    ``status`` with the previous plan's input.
     """
 
     def __init__(self, x0: Array, feet0: Array, command: generator.Command,
@@ -155,17 +157,39 @@ class Controller:
         self._tick = _tick_program(self.config)
         self._input = jnp.zeros_like(x0)
         self._out = jnp.zeros((_OUT_SIZE,), rti_dtype)
+        self._pending = False
 
     def step(self, x: Array) -> TickOutput:
         """One tick at the measured state ``x`` ((12,), the dtype of the constructor's x0);
-        waits for the tick and returns its output on the host (numpy)."""
+        waits for the tick and returns its output on the host (numpy): ``dispatch(x)`` then
+        ``result()``."""
+        self.dispatch(x)
+        return self.result()
+
+    def dispatch(self, x: Array) -> None:
+        """Start the tick at ``x`` without waiting for it (on a GPU the card runs it while the
+        caller goes on); ``result()`` collects it.  A second dispatch before ``result()`` is a
+        ValueError (its output would overwrite the first's)."""
+        if self._pending:
+            raise ValueError("the last dispatched tick was not collected: call result() first.")
         if not isinstance(x, (np.ndarray, jax.Array)):
             x = np.asarray(x)
         if x.shape != (12,) or x.dtype != self.state_dtype:  # the checks, off the fast path
             validate_state(x, self.state_dtype)
         self._input = _stage(self._input, x)  # a numpy state goes to the device here
         self._carry, self._out = self._tick(self._carry, self._out, self._data, self._input)
+        self._pending = True
+
+    def ready(self) -> None:
+        """Wait until the dispatched tick's output is on the device (not yet on the host)."""
+        self._out.block_until_ready()
+
+    def result(self) -> TickOutput:
+        """The output of the dispatched tick, on the host (numpy; waits for it)."""
+        if not self._pending:
+            raise ValueError("no tick was dispatched since the last result().")
         host = np.array(self._out, copy=True)  # a copy: the buffer is donated next tick
+        self._pending = False
         return TickOutput(host[:12], np.int32(host[12]), np.int32(host[13]))
 
     @property

@@ -93,14 +93,18 @@ def test_latency_report_schema(tmp_path):
     assert (row["N"], row["dtype"], row["ticks"]) == (N, "float64", 3)
     for key in ("prepare_us", "feedback_us", "prepare_plus_feedback_us", "rti_step_us",
                 "sqp_us", "qp_iterations", "sqp_iterations", "rti_step_warm_us",
-                "rti_step_over_warm", "rti_step_packed_us", "pack_us", "controller_tick_us"):
+                "rti_step_over_warm", "rti_step_packed_us", "pack_us", "controller_tick_us",
+                "controller_ready_us"):
         _positive_finite_stats(row[key])
     assert len(row["per_tick"]["rti_step_warm_s"]) == 3
     assert len(row["per_tick"]["rti_step_packed_s"]) == 3
     # The packed step solved every tick as the tick's own step did.
     assert row["packed_mismatches"] == 0
-    # So did the controller, fed the loop's states in lockstep.
+    # So did the controller, fed the loop's states in lockstep; its output was on the device
+    # before it was on the host.
     assert row["controller_mismatches"] == 0
+    ticks = row["per_tick"]
+    assert all(0 < r <= t for r, t in zip(ticks["controller_ready_s"], ticks["controller_tick_s"]))
     assert sum(row["rti_status"].values()) == 3
     with pytest.raises(ValueError, match="warm_repeats"):
         latency.LatencyConfig(warm_repeats=-1)
@@ -109,6 +113,7 @@ def test_latency_report_schema(tmp_path):
     assert "warm repeats" in table and "--warm-repeats 2" in table
     assert "packed" in table and "--packed" in table
     assert "controller tick" in table and "--controller" in table
+    assert "ready on the device" in table
 
 
 def test_phases_breakdown():

@@ -90,6 +90,26 @@ def test_bad_state_is_a_value_error_and_a_nan_state_a_status():
     assert int(ctrl.step(setup["x0"]).status) == Status.SUCCESS
 
 
+def test_dispatch_then_result_is_step_and_misuse_is_a_value_error(reference_log):
+    log = reference_log
+    a = controller.Controller(**_setup(), horizon=N)
+    b = controller.Controller(**_setup(), horizon=N)
+    for t in range(2):
+        b.dispatch(log.states[t])
+        b.ready()
+        split = b.result()
+        whole = a.step(log.states[t])
+        np.testing.assert_array_equal(split.u0, whole.u0)
+        assert (int(split.status), int(split.qp_iterations)) == (int(whole.status),
+                                                                 int(whole.qp_iterations))
+    with pytest.raises(ValueError, match="no tick was dispatched"):
+        b.result()
+    b.dispatch(log.states[2])
+    with pytest.raises(ValueError, match="not collected"):
+        b.dispatch(log.states[3])
+    assert int(b.result().qp_iterations) == int(log.stats.iterations[2])
+
+
 def test_set_command_reaches_the_next_tick():
     setup = _setup()
     ctrl = controller.Controller(**setup, horizon=N)
