@@ -24,8 +24,7 @@ computation.
 
 from __future__ import annotations
 
-import functools
-from functools import partial
+from functools import lru_cache, partial
 from typing import NamedTuple
 
 import jax
@@ -36,7 +35,7 @@ from nmpc_jax import closed_loop, packing, rti
 from nmpc_jax.reference import generator
 from nmpc_jax.reference.gait import GaitState
 from nmpc_jax.terrain import Heightmap
-from nmpc_jax.types import Array, ModelData, Weights
+from nmpc_jax.types import NU, NX, Array, ModelData, Weights
 from nmpc_jax.validation import validate_state
 
 
@@ -87,8 +86,8 @@ def _problem(data: ControllerData, x, feet, gait, command, horizon: int, dtype):
     return jax.tree.map(lambda a: a.astype(dtype), ocp), feet_next, gait_next
 
 
-# The output buffer: u0 (12,), then the status and the iteration count as exact small floats.
-_OUT_SIZE = 14
+# The output buffer: u0 (NU,), then the status and the iteration count as exact small floats.
+_OUT_SIZE = NU + 2
 
 
 def _tick(carry_flat: Array, out_flat: Array, data_flat: Array, x: Array, config: _Config):
@@ -105,7 +104,7 @@ def _tick(carry_flat: Array, out_flat: Array, data_flat: Array, x: Array, config
     return config.carry.pack(nxt), out
 
 
-@functools.lru_cache(maxsize=None)
+@lru_cache(maxsize=None)
 def _tick_program(config: _Config):
     """The jitted tick of one config, shared by the controllers of equal configs (built once
     per controller, so a tick does not hash its static config again)."""
@@ -160,7 +159,7 @@ class Controller:
         self._pending = False
 
     def step(self, x: Array) -> TickOutput:
-        """One tick at the measured state ``x`` ((12,), the dtype of the constructor's x0);
+        """One tick at the measured state ``x`` ((NX,), the dtype of the constructor's x0);
         waits for the tick and returns its output on the host (numpy): ``dispatch(x)`` then
         ``result()``."""
         self.dispatch(x)
@@ -174,7 +173,7 @@ class Controller:
             raise ValueError("the last dispatched tick was not collected: call result() first.")
         if not isinstance(x, (np.ndarray, jax.Array)):
             x = np.asarray(x)
-        if x.shape != (12,) or x.dtype != self.state_dtype:  # the checks, off the fast path
+        if x.shape != (NX,) or x.dtype != self.state_dtype:  # the checks, off the fast path
             validate_state(x, self.state_dtype)
         self._input = _stage(self._input, x)  # a numpy state goes to the device here
         self._carry, self._out = self._tick(self._carry, self._out, self._data, self._input)
@@ -190,7 +189,7 @@ class Controller:
             raise ValueError("no tick was dispatched since the last result().")
         host = np.array(self._out, copy=True)  # a copy: the buffer is donated next tick
         self._pending = False
-        return TickOutput(host[:12], np.int32(host[12]), np.int32(host[13]))
+        return TickOutput(host[:NU], np.int32(host[NU]), np.int32(host[NU + 1]))
 
     @property
     def carry(self) -> ControllerCarry:

@@ -29,16 +29,15 @@ pinned._tick = jax.jit(partial(controller._tick, config=pinned.config), donate_a
 
 def step(name, c, x):
     t0 = time.perf_counter()
-    c._input = controller._stage(c._input, x)
-    c._carry, c._out = c._tick(c._carry, c._out, c._data, c._input)
+    c.dispatch(x)
     if name == "async":
         c._out.copy_to_host_async()
     t1 = time.perf_counter()
-    c._out.block_until_ready()
+    c.ready()
     t2 = time.perf_counter()
-    host = np.array(c._out, copy=True)
+    out = c.result()
     t3 = time.perf_counter()
-    return host, (t1 - t0, t2 - t1, t3 - t2, t3 - t0)
+    return out, (t1 - t0, t2 - t1, t3 - t2, t3 - t0)
 
 
 try:  # pinned host outputs need a backend that places them (CUDA: yes; CPU: no)
@@ -52,11 +51,11 @@ except Exception as e:  # noqa: BLE001 - reported, and the variant left out
 
 def on_tick(tick, record):
     for name, c in ctrls.items():
-        host, times = step(name, c, tick.x0_64)
+        result, times = step(name, c, tick.x0_64)
         for k, v in zip(("dispatch", "wait", "readback", "total"), times):
             record[f"{name}_{k}"] = 1e6 * v
-        record[f"{name}_ok"] = (int(host[12]) == record["status"]
-                                and int(host[13]) == record["qp_iterations"])
+        record[f"{name}_ok"] = (int(result.status) == record["status"]
+                                and int(result.qp_iterations) == record["qp_iterations"])
 
 
 records = loop.run(ticks, warmup=10, on_tick=on_tick)
