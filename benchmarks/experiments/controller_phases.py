@@ -2,7 +2,7 @@
 host time of the staging call, the host time of the tick's dispatch (it returns once the host
 has launched the last graph, after the IPM loop's predicate copies), the wait until the output
 is ready, and the read-back:
-python -m benchmarks.experiments.controller_phases RICCATI [TICKS] [JSON]."""
+python -m benchmarks.experiments.controller_phases RICCATI [TICKS] [JSON] [SPECULATIVE]."""
 import json
 import sys
 import time
@@ -16,7 +16,9 @@ from nmpc_jax import controller  # noqa: E402
 
 ric = sys.argv[1]
 ticks = int(sys.argv[2]) if len(sys.argv) > 2 else 100
-loop = common.ClosedLoop(50, "float32", common.SolverConfig(riccati=ric).options())
+spec = int(sys.argv[4]) if len(sys.argv) > 4 else 0
+loop = common.ClosedLoop(50, "float32", common.SolverConfig(
+    riccati=ric, speculative_iterations=spec).options())
 ctrl = loop.controller()
 keys = ("check", "stage", "dispatch", "wait", "readback", "total")
 

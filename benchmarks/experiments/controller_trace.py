@@ -1,5 +1,6 @@
 """Trace the controller's ticks in the latency loop and sum XLA's CUDA-graph updates inside
-them: python -m benchmarks.experiments.controller_trace OUTDIR RICCATI [TICKS [TAG]].
+them: python -m benchmarks.experiments.controller_trace OUTDIR RICCATI [TICKS [TAG
+[SPECULATIVE]]] (SPECULATIVE: ``IPMOptions.speculative_iterations``, default 0).
 
 Prints, per traced ``Controller.step`` call, its host time and the host time of the
 ``command_buffer::update`` events inside it (graphs re-recorded because buffer addresses moved),
@@ -20,7 +21,9 @@ from benchmarks import common  # noqa: E402
 outdir, ric = sys.argv[1], sys.argv[2]
 ticks = int(sys.argv[3]) if len(sys.argv) > 3 else 5
 tag = f"-{sys.argv[4]}" if len(sys.argv) > 4 else ""
-loop = common.ClosedLoop(50, "float32", common.SolverConfig(riccati=ric).options())
+spec = int(sys.argv[5]) if len(sys.argv) > 5 else 0
+loop = common.ClosedLoop(50, "float32", common.SolverConfig(
+    riccati=ric, speculative_iterations=spec).options())
 ctrl = loop.controller()
 
 

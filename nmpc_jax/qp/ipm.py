@@ -76,10 +76,12 @@ class IPMOptions:
                             convergence test, each masked once the solve has stopped, so the
                             iterates, status and iteration count are those of 0 (the
                             default).  On a GPU every test of the ``while`` loop copies its
-                            predicate to the host and waits for it; these iterations save
-                            those copies but make the program's first CUDA graph bigger.  On
-                            an H100 (session 17) 2 made one robot's RTI step 1.20x slower, so
-                            the default is 0.  No effect on the native kernel.
+                            predicate to the host and waits for it, and the host launches the
+                            next iteration only then; these iterations run as a loop of
+                            static trip count, which XLA runs without those copies, so the
+                            host launches iteration k + 1 while the card runs k (session 19;
+                            session 17's unrolled form made one robot's RTI step 1.20x slower
+                            on an H100).  No effect on the native kernel.
     kernel:                 "auto" (default): where JAX's default backend is the CPU, with
                             ``riccati="sequential"``, the whole solve runs as one native call
                             (``qp.native``: this algorithm in C++, several times faster than
@@ -462,11 +464,17 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
         jnp.where(converged(stats0), jnp.int32(Status.SUCCESS), jnp.int32(_RUNNING)),
     )
     carry = (init, jnp.zeros((), jnp.int32), status0, stats0, res0)
-    # Iterations before the loop's first test (no predicate copied to the host): each is kept
-    # only while the solve runs, so the result is the loop's.
-    for _ in range(min(options.speculative_iterations, options.max_iterations)):
-        running = carry[2] == _RUNNING
-        carry = jax.tree.map(lambda new, old: jnp.where(running, new, old), body(carry), carry)
+    # Iterations before the loop's first test, as a loop of static trip count: XLA knows its
+    # count, so on a GPU no predicate is copied to the host and the host launches the next
+    # iteration while the card runs this one.  Each is kept only while the solve runs, so the
+    # result is the while loop's.
+    def masked(_, c):
+        running = c[2] == _RUNNING
+        return jax.tree.map(lambda new, old: jnp.where(running, new, old), body(c), c)
+
+    speculative = min(options.speculative_iterations, options.max_iterations)
+    if speculative:
+        carry = jax.lax.fori_loop(0, speculative, masked, carry)
     it, _, status, stats, _ = jax.lax.while_loop(lambda c: c[2] == _RUNNING, body, carry)
     return QPSolution(iterate=it, status=status, stats=stats)
 
