@@ -13,7 +13,8 @@ Every buffer the tick's program touches keeps its address from tick to tick:
 - the measured state is first copied into a kept input buffer (a one-copy program on a donated
   buffer), and the tick reads it there;
 - the tick writes its output (u0, status, iterations) into a kept, donated output buffer, which
-  ``step`` reads back.
+  ``step`` reads back; on a GPU the output goes instead to page-locked host memory, written by
+  the program itself, so reading it is a host copy (``host_output_memory``).
 
 Why: on a GPU a call's cost depends on its buffers as much as on its kernels.  XLA updates a
 program's CUDA graphs whenever the addresses of the buffers its kernels touch change
@@ -30,6 +31,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import SingleDeviceSharding
 
 from nmpc_jax import closed_loop, packing, rti
 from nmpc_jax.reference import generator
@@ -104,11 +106,33 @@ def _tick(carry_flat: Array, out_flat: Array, data_flat: Array, x: Array, config
     return config.carry.pack(nxt), out
 
 
+def host_output_memory(device) -> str | None:
+    """The memory kind the tick writes its output into on ``device``: "pinned_host" (page-locked
+    host memory the card writes into, so reading the output is a host copy) where the device
+    is a GPU that offers it, None (the device's own memory, read back by a transfer)
+    elsewhere: XLA's CPU backend does not place outputs in other memories."""
+    if device.platform == "cpu":
+        return None
+    kinds = {m.kind for m in device.addressable_memories()}
+    return "pinned_host" if "pinned_host" in kinds else None
+
+
 @lru_cache(maxsize=None)
-def _tick_program(config: _Config):
-    """The jitted tick of one config, shared by the controllers of equal configs (built once
-    per controller, so a tick does not hash its static config again)."""
-    return jax.jit(partial(_tick, config=config), donate_argnums=(0, 1), keep_unused=True)
+def _tick_program(config: _Config, device, output_memory: str | None):
+    """The jitted tick of one config on one device, shared by the controllers of equal configs
+    (built once per controller, so a tick does not hash its static config again).
+
+    With an output in device memory the output buffer is donated (the new output lands where
+    the old one was).  With a "pinned_host" output (a GPU) the program ends by copying the
+    output into host memory (H100, session 19: reading the 14 floats back took 83 us against
+    717 us for the transfer of a device buffer, and the tick 1.41 against 2.55 ms); the old
+    output is then not an operand."""
+    tick = partial(_tick, config=config)
+    if output_memory is None:
+        return jax.jit(tick, donate_argnums=(0, 1), keep_unused=True)
+    shardings = (SingleDeviceSharding(device),
+                 SingleDeviceSharding(device, memory_kind=output_memory))
+    return jax.jit(tick, donate_argnums=0, out_shardings=shardings)
 
 
 @partial(jax.jit, donate_argnums=0)
@@ -153,7 +177,9 @@ class Controller:
                               options)
         self._data = jax.device_put(self.config.data.pack(data))
         self._carry = self.config.carry.pack(carry)
-        self._tick = _tick_program(self.config)
+        device = next(iter(self._data.devices()))
+        self.output_memory = host_output_memory(device)
+        self._tick = _tick_program(self.config, device, self.output_memory)
         self._input = jnp.zeros_like(x0)
         self._out = jnp.zeros((_OUT_SIZE,), rti_dtype)
         self._pending = False

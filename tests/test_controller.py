@@ -44,8 +44,9 @@ def test_ticks_are_those_of_the_srbd_closed_loop(reference_log):
     assert np.all(np.asarray(log.status) == Status.SUCCESS)
 
     def addresses():
-        return [b.unsafe_buffer_pointer() for b in (ctrl._carry, ctrl._input, ctrl._out,
-                                                     ctrl._data)]
+        # A device-memory output is donated and stays in place; a pinned-host one (GPUs) is new.
+        out = (ctrl._out,) if ctrl.output_memory is None else ()
+        return [b.unsafe_buffer_pointer() for b in (ctrl._carry, ctrl._input, ctrl._data, *out)]
 
     first, outs = addresses(), []
     for t in range(TICKS):
@@ -125,3 +126,26 @@ def test_set_command_reaches_the_next_tick():
     assert not np.allclose(a.u0, b.u0)
     with pytest.raises(ValueError):
         ctrl.set_command(generator.make_command((0.3, 0.0), 0.0, dtype=jnp.float32))
+
+
+class _Memory:
+    def __init__(self, kind):
+        self.kind = kind
+
+
+class _Device:
+    def __init__(self, platform, kinds):
+        self.platform, self._kinds = platform, kinds
+
+    def addressable_memories(self):
+        return [_Memory(k) for k in self._kinds]
+
+
+def test_output_memory_is_pinned_host_only_where_a_gpu_offers_it():
+    assert controller.host_output_memory(jax.devices("cpu")[0]) is None
+    assert controller.host_output_memory(
+        _Device("gpu", ("device", "pinned_host", "unpinned_host"))) == "pinned_host"
+    assert controller.host_output_memory(_Device("gpu", ("device",))) is None
+    assert controller.host_output_memory(_Device("cpu", ("device", "pinned_host"))) is None
+    ctrl = controller.Controller(**_setup(), horizon=N)
+    assert ctrl.output_memory == controller.host_output_memory(jax.devices()[0])

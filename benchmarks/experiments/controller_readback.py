@@ -1,16 +1,15 @@
 """Three ways to get a controller tick's output to the host, in lockstep in the latency loop
-(untraced): the kept, donated device buffer read by ``np.array`` (``Controller.step`` today);
-the same with ``copy_to_host_async`` issued right after the dispatch; and the output written
-by the program itself into pinned host memory (``memory_kind="pinned_host"``):
-python -m benchmarks.experiments.controller_readback RICCATI [TICKS] [JSON]."""
+(untraced): the kept, donated device buffer read by ``np.array`` ("kept": ``Controller`` until
+session 18); the same with ``copy_to_host_async`` issued right after the dispatch ("async");
+and the output written by the program itself into pinned host memory ("pinned":
+``controller.host_output_memory``, ``Controller``'s choice on a GPU since session 19):
+python -m benchmarks.experiments.controller_readback RICCATI [TICKS] [JSON] [SPECULATIVE]."""
 import json
 import sys
 import time
-from functools import partial
 
 import jax
 import numpy as np
-from jax.sharding import SingleDeviceSharding
 
 jax.config.update("jax_enable_x64", True)
 from benchmarks import common  # noqa: E402
@@ -18,13 +17,25 @@ from nmpc_jax import controller  # noqa: E402
 
 ric = sys.argv[1]
 ticks = int(sys.argv[2]) if len(sys.argv) > 2 else 60
-loop = common.ClosedLoop(50, "float32", common.SolverConfig(riccati=ric).options())
-ctrls = {"kept": loop.controller(), "async": loop.controller(), "pinned": loop.controller()}
+spec = int(sys.argv[4]) if len(sys.argv) > 4 else 0
+loop = common.ClosedLoop(50, "float32", common.SolverConfig(
+    riccati=ric, speculative_iterations=spec).options())
 dev = jax.devices()[0]
-pinned = ctrls["pinned"]
-pinned._tick = jax.jit(partial(controller._tick, config=pinned.config), donate_argnums=0,
-                       out_shardings=(SingleDeviceSharding(dev),
-                                      SingleDeviceSharding(dev, memory_kind="pinned_host")))
+
+
+def device_output(c):
+    """c with its output in device memory (donated, read back by a transfer)."""
+    c._tick = controller._tick_program(c.config, dev, None)
+    c.output_memory = None
+    return c
+
+
+ctrls = {"kept": device_output(loop.controller()), "async": device_output(loop.controller())}
+pinned = loop.controller()  # Controller's own choice: pinned host memory where offered
+if pinned.output_memory == "pinned_host":
+    ctrls["pinned"] = pinned
+else:
+    print("pinned variant left out: this device offers no pinned_host output memory")
 
 
 def step(name, c, x):
@@ -40,15 +51,6 @@ def step(name, c, x):
     return out, (t1 - t0, t2 - t1, t3 - t2, t3 - t0)
 
 
-try:  # pinned host outputs need a backend that places them (CUDA: yes; CPU: no)
-    step("pinned", pinned, loop.x_init)
-    ctrls["pinned"] = loop.controller()  # a fresh carry for the loop, the same program
-    ctrls["pinned"]._tick = pinned._tick
-except Exception as e:  # noqa: BLE001 - reported, and the variant left out
-    print("pinned variant left out:", type(e).__name__, str(e).splitlines()[0])
-    del ctrls["pinned"]
-
-
 def on_tick(tick, record):
     for name, c in ctrls.items():
         result, times = step(name, c, tick.x0_64)
@@ -56,6 +58,7 @@ def on_tick(tick, record):
             record[f"{name}_{k}"] = 1e6 * v
         record[f"{name}_ok"] = (int(result.status) == record["status"]
                                 and int(result.qp_iterations) == record["qp_iterations"])
+        record[f"{name}_u0"] = result.u0
 
 
 records = loop.run(ticks, warmup=10, on_tick=on_tick)
@@ -65,6 +68,8 @@ for name in ctrls:
                  for k in ("dispatch", "wait", "readback", "total")}
     out[name]["total_min"] = float(np.min([r[f"{name}_total"] for r in records]))
     out[name]["mismatches"] = int(sum(not r[f"{name}_ok"] for r in records))
+    out[name]["max_u0_difference_to_kept"] = float(max(
+        np.max(np.abs(r[f"{name}_u0"] - r["kept_u0"])) for r in records))
     print(name, {k: round(v, 1) for k, v in out[name].items()})
 out["qp_iterations_median"] = float(np.median([r["qp_iterations"] for r in records]))
 out["machine"] = common.machine_info()

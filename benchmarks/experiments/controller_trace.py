@@ -2,9 +2,9 @@
 them: python -m benchmarks.experiments.controller_trace OUTDIR RICCATI [TICKS [TAG
 [SPECULATIVE]]] (SPECULATIVE: ``IPMOptions.speculative_iterations``, default 0).
 
-Prints, per traced ``Controller.step`` call, its host time and the host time of the
-``command_buffer::update`` events inside it (graphs re-recorded because buffer addresses moved),
-and keeps the trace in OUTDIR."""
+Prints, per traced ``Controller.step`` call, its host time, the host time of the
+``command_buffer::update`` events inside it (graphs re-recorded because buffer addresses moved)
+and its device-to-host copies (the while loops' predicates), and keeps the trace in OUTDIR."""
 import glob
 import gzip
 import json
@@ -19,6 +19,7 @@ jax.config.update("jax_enable_x64", True)
 from benchmarks import common  # noqa: E402
 
 outdir, ric = sys.argv[1], sys.argv[2]
+os.makedirs(outdir, exist_ok=True)
 ticks = int(sys.argv[3]) if len(sys.argv) > 3 else 5
 tag = f"-{sys.argv[4]}" if len(sys.argv) > 4 else ""
 spec = int(sys.argv[5]) if len(sys.argv) > 5 else 0
@@ -46,7 +47,10 @@ for e in sorted((e for e in events if e["name"].startswith("PjitFunction(")
     if not calls or e["ts"] > calls[-1]["ts"] + calls[-1]["dur"]:
         calls.append(e)
 updates = [e for e in events if e["name"].startswith("command_buffer::update")]
+copies = [e for e in events if e["name"] == "MemcpyD2H"]  # the while loops' predicates
 for c in calls:
     inside = sum(u["dur"] for u in updates if c["ts"] <= u["ts"] <= c["ts"] + c["dur"])
-    print(f"controller tick: {c['dur']:8.1f} us host, graph updates inside {inside:8.1f} us")
+    n_copies = sum(c["ts"] <= u["ts"] <= c["ts"] + c["dur"] for u in copies)
+    print(f"controller tick: {c['dur']:8.1f} us host, graph updates inside {inside:8.1f} us, "
+          f"{n_copies} device-to-host copies")
 print("ticks", [(int(r["out"].qp_iterations), int(r["out"].status)) for r in records])
