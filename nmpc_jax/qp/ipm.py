@@ -239,6 +239,19 @@ def max_step_to_boundary(v: Array, dv: Array) -> Array:
     return jnp.minimum(1.0, jnp.min(ratio))
 
 
+def _flat(*arrays: Array) -> Array:
+    """The arrays raveled into one vector.  One min / max / all over it is one GPU kernel where
+    one per array is one each (a single robot's IPM iteration is bound by kernel count), and
+    gives the same value exactly."""
+    return jnp.concatenate([jnp.ravel(a) for a in arrays])
+
+
+def _step_to_boundary(s: Array, ds: Array, lam: Array, dlam: Array) -> Array:
+    """Largest alpha in (0, 1] that keeps both s and lam >= 0: the smaller of the two
+    ``max_step_to_boundary``, in one reduction."""
+    return max_step_to_boundary(_flat(s, lam), _flat(ds, dlam))
+
+
 def _scales(qp: OCPQP):
     def amax(a):
         return jnp.max(jnp.abs(a)) if a.size else jnp.zeros((), a.dtype)
@@ -274,8 +287,10 @@ def next_status(failure: Array, converged: Array, iterations: Array, max_iterati
 
 
 def _all_finite(tree) -> Array:
-    leaves = jax.tree.leaves(tree)
-    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in leaves]))
+    leaves = [a for a in jax.tree.leaves(tree) if a.size]
+    if not leaves:
+        return jnp.asarray(True)
+    return jnp.all(jnp.isfinite(_flat(*leaves)))  # one reduction (float leaves promote exactly)
 
 
 def initial_iterate(qp: OCPQP, warm_start: QPIterate | None, floor: float) -> QPIterate:
@@ -357,9 +372,7 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
 
     def measure(it: QPIterate):
         it, res, stationarity = _measure(qp, st, it, unroll, lq, ops.Phi)
-        primal = jnp.max(jnp.abs(res.r_dyn))
-        if nc_total:
-            primal = jnp.maximum(primal, jnp.max(jnp.abs(res.r_c)))
+        primal = jnp.max(jnp.abs(_flat(res.r_dyn, res.r_c) if nc_total else res.r_dyn))
         # Largest single s * lambda (not the mean), so every constraint meets the tolerance.
         comp = jnp.max(it.s * it.lam) if nc_total else jnp.zeros((), dtype)
         return it, res, SolverStats(
@@ -412,9 +425,7 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
             barrier=barrier,
         )
         _, _, ds_aff, dlam_aff = direction(factor, it, res, zero, vec)
-        alpha_aff = jnp.minimum(
-            max_step_to_boundary(it.s, ds_aff), max_step_to_boundary(it.lam, dlam_aff)
-        )
+        alpha_aff = _step_to_boundary(it.s, ds_aff, it.lam, dlam_aff)
         mu_aff = jnp.sum((it.s + alpha_aff * ds_aff) * (it.lam + alpha_aff * dlam_aff)) / max(
             nc_total, 1
         )
@@ -427,10 +438,7 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
         mu_target = jnp.maximum(sigma * mu, 0.1 * tol * mu_scale)
         target = mu_target - ds_aff * dlam_aff
         dx, du, ds, dlam = direction(factor, it, res, target)
-        alpha = jnp.minimum(
-            1.0,
-            tau * jnp.minimum(max_step_to_boundary(it.s, ds), max_step_to_boundary(it.lam, dlam)),
-        )
+        alpha = jnp.minimum(1.0, tau * _step_to_boundary(it.s, ds, it.lam, dlam))
 
         new = QPIterate(
             x=it.x + alpha * dx,
@@ -443,9 +451,9 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
         new_ok = _all_finite(new)
         diverged = jnp.asarray(False)
         if nc_total:
-            diverged = (jnp.max(new.lam) > options.infeasibility_threshold * dual_scale) | (
-                jnp.max(new.s) > options.infeasibility_threshold * primal_scale
-            )
+            # lam > c_d or s > c_p, in one reduction (x - c > 0 exactly when x > c).
+            thr = options.infeasibility_threshold
+            diverged = jnp.max(_flat(new.lam - thr * dual_scale, new.s - thr * primal_scale)) > 0
         fail = failure_status(factor_ok, new_ok, diverged)
         keep_old = fail != _RUNNING
         it_next = jax.tree.map(lambda a, b: jnp.where(keep_old, a, b), it, new)
