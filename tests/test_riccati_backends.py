@@ -240,9 +240,10 @@ def test_pallas_kernels_lower_to_triton_for_a_gpu(backend, monkeypatch):
     without a GPU; what would fail there, an operation Triton's lowering lacks, fails here), one
     Triton call per kernel launch site: per iteration one factorisation, one vector pass, two
     forward passes, and the costates of the two measurements (initial point and loop).  The
-    parallel kernels at N = 8: the factorisation's elements, 4 combination levels over its 9
-    elements and the gains; for each forward and vector pass an init kernel, 4 levels over the
-    8 stages and a final kernel; 3 levels over the costates' 7."""
+    parallel kernels at N = 8: 4 combination levels over the factorisation's 9 elements (the
+    elements made in the first, the gains in the last); for each forward and vector pass 4
+    levels over the 8 stages (the stage maps made in the first, the values read off in the
+    last); 3 levels over the costates' 7."""
     monkeypatch.setattr(rl, "_on_gpu", lambda: True)
     qp, *_ = _lq((8, 12, 12, 24), 11)
     qp = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), qp)
@@ -253,5 +254,5 @@ def test_pallas_kernels_lower_to_triton_for_a_gpu(backend, monkeypatch):
     if backend == "pallas":
         assert calls == 1 + 1 + 2 + 2
     else:
-        factorize, forward, vector, costates = 1 + 4 + 1, 1 + 4 + 1, 1 + 4 + 1, 3
+        factorize, forward, vector, costates = 4, 4, 4, 3
         assert calls == factorize + 2 * forward + vector + 2 * costates
