@@ -177,9 +177,8 @@ def feedback(
         qp = prepared.qp._replace(x0=x0 - lin.xs[0])
         sol = solve_qp(qp, prepared.warm_start, options.qp)
         candidate = Trajectory(xs=lin.xs + sol.iterate.x, us=lin.us + sol.iterate.u)
-        ok = _usable(sol.status) & jnp.all(jnp.isfinite(candidate.xs)) & jnp.all(
-            jnp.isfinite(candidate.us)
-        )
+        ok = _usable(sol.status) & jnp.all(jnp.isfinite(jnp.concatenate(  # one reduction
+            [jnp.ravel(candidate.xs), jnp.ravel(candidate.us)])))
         status = jnp.where(
             ok | ~_usable(sol.status), sol.status, jnp.int32(Status.NONFINITE)
         ).astype(jnp.int32)

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from nmpc_jax.qp import IPMOptions, native, solve_qp
+from nmpc_jax.qp import IPMOptions, ipm, native, solve_qp
 from nmpc_jax.qp.types import OCPQP, QPIterate
 from nmpc_jax.types import Status
 from references import casadi_qp as cq
@@ -93,10 +93,13 @@ def _both(qp, options, warm_start=None):
     return tuple(_solve(qp, warm_start, options=options[k]) for k in ("xla", "native"))
 
 
-def _assert_same(xla, nat, rtol=1e-9, residual_atol=1e-10):
+def _assert_same(xla, nat, qp, rtol=1e-9, residual_atol=1e-10):
     """Same status and iteration count, iterates within ``rtol`` relative, and the same
-    statistics (primal and dual residuals to ``residual_atol``, as they are round-off at a
-    converged point; complementarity, which is not, to 1e-6 relative)."""
+    statistics (primal and dual residuals to ``residual_atol`` times the QP's primal and dual
+    scales, the scales of the IPM's own convergence test, as they are round-off at a converged
+    point and round-off grows with the data; complementarity, which is not, to 1e-6
+    relative)."""
+    scales = dict(zip(("primal_residual", "dual_residual"), map(float, ipm._scales(qp))))
     assert int(nat.status) == int(xla.status), (Status(int(nat.status)), Status(int(xla.status)))
     assert int(nat.stats.iterations) == int(xla.stats.iterations)
     for name in QPIterate._fields:
@@ -105,7 +108,7 @@ def _assert_same(xla, nat, rtol=1e-9, residual_atol=1e-10):
         assert _rel(a, b) <= rtol, (name, _rel(a, b))
     for name in ("primal_residual", "dual_residual"):
         a, b = float(getattr(nat.stats, name)), float(getattr(xla.stats, name))
-        assert abs(a - b) <= residual_atol + 1e-6 * abs(b), (name, a, b)
+        assert abs(a - b) <= residual_atol * scales[name] + 1e-6 * abs(b), (name, a, b)
     a, b = float(nat.stats.complementarity), float(xla.stats.complementarity)
     assert abs(a - b) <= 1e-6 * abs(b), ("complementarity", a, b)
 
@@ -141,7 +144,7 @@ def test_matches_xla_and_dense_reference(size, active):
     qp, ref = _case(size, active)
     assert np.any(np.asarray(qp.C) != 0)  # rows on states and inputs
     xla, nat = _both(qp, OPTIONS)
-    _assert_same(xla, nat)
+    _assert_same(xla, nat, qp)
     _assert_matches_reference(qp, nat, ref)
     assert 0 < int(nat.stats.iterations) < OPTIONS["native"].max_iterations
     if active:
@@ -155,7 +158,7 @@ def test_unconstrained_qp():
     qp = qp._replace(C=qp.C[:, :0], D=qp.D[:, :0], d=qp.d[:, :0])
     xs, us, pi, _ = cq.solve_eq_qp_dense(qp)
     xla, nat = _both(qp, OPTIONS)
-    _assert_same(xla, nat)
+    _assert_same(xla, nat, qp)
     assert int(nat.status) == Status.SUCCESS
     assert nat.iterate.lam.shape == (6, 0) and nat.iterate.s.shape == (6, 0)
     assert _rel(nat.iterate.x, xs) <= 1e-10 and _rel(nat.iterate.u, us) <= 1e-10
@@ -180,7 +183,7 @@ def _state_constrained_case():
 def test_state_constraints():
     qp, ref = _state_constrained_case()
     xla, nat = _both(qp, OPTIONS)
-    _assert_same(xla, nat)
+    _assert_same(xla, nat, qp)
     _assert_matches_reference(qp, nat, ref)
     # The pure state rows are active (lam > 0) at most stages.
     assert np.sum(np.asarray(nat.iterate.lam)[1:, -1] > 1e-3) >= 5
@@ -194,14 +197,14 @@ def test_input_only_newton_matrix():
     qp, _ = _case(LOCOMOTION, True)
     input_only = _modified(qp, C=np.zeros(qp.C.shape))
     xla, nat = _both(input_only, INPUT_ONLY)
-    _assert_same(xla, nat)
+    _assert_same(xla, nat, input_only)
     _assert_matches_reference(input_only, nat, cq.solve_qp_dense(input_only))
     # Same iterates as the full Newton matrix (C = 0: the same method).
     full = _solve(input_only, options=OPTIONS["native"])
     assert int(full.stats.iterations) == int(nat.stats.iterations)
     assert _rel(full.iterate.u, nat.iterate.u) <= 1e-12
     xla, nat = _both(qp, INPUT_ONLY)
-    _assert_same(xla, nat)
+    _assert_same(xla, nat, qp)
     assert int(nat.status) == Status.MAX_ITERATIONS and int(nat.stats.iterations) == 20
 
 
@@ -238,12 +241,12 @@ def test_sparse_constraint_rows(state_terms):
     assert (np.count_nonzero(np.asarray(qp.D)[0], axis=1) <= 3).all()
     ref = cq.solve_qp_dense(qp)
     xla, nat = _both(qp, OPTIONS)
-    _assert_same(xla, nat)
+    _assert_same(xla, nat, qp)
     _assert_matches_reference(qp, nat, ref)
     assert np.sum(np.asarray(nat.iterate.lam) > 1e-3) >= 3
     if not state_terms:
         xla, nat = _both(qp, INPUT_ONLY)
-        _assert_same(xla, nat)
+        _assert_same(xla, nat, qp)
         _assert_matches_reference(qp, nat, ref)
 
 
@@ -254,7 +257,7 @@ def test_long_horizon():
     so the unique solution of this strictly convex QP; qpOASES takes over a minute here)."""
     qp = _qp((50, 12, 12, 24), True)
     xla, nat = _both(qp, OPTIONS)
-    _assert_same(xla, nat)
+    _assert_same(xla, nat, qp)
     assert int(nat.status) == Status.SUCCESS
     lam = np.asarray(nat.iterate.lam)
     active = lam > 1e-6 * lam.max()
@@ -295,7 +298,7 @@ def test_warm_start(start):
     qp, ref = _case(LOCOMOTION, True)
     warm = start(qp, np.random.default_rng(3))
     xla, nat = _both(qp, OPTIONS, warm)
-    _assert_same(xla, nat)
+    _assert_same(xla, nat, qp)
     _assert_matches_reference(qp, nat, ref)
     cold = _solve(qp, options=OPTIONS["native"])
     assert int(nat.stats.iterations) != int(cold.stats.iterations) or not np.array_equal(
@@ -397,7 +400,7 @@ def test_failures_match_xla(name):
         assert np.isfinite(a).all() and np.isfinite(b).all(), field
         assert _rel(a, b) <= 1e-9, field
     if expected != Status.NONFINITE:
-        _assert_same(xla, nat)
+        _assert_same(xla, nat, qp)
 
 
 # ------------------------------------------------------------------------------------------
@@ -424,7 +427,7 @@ def test_vmap_equals_single_solves():
         one = _solve(qp, options=OPTIONS["native"])
         assert int(one.status) == Status.SUCCESS
         _assert_bitwise_equal(_index(batch, i), one)
-        _assert_same(_solve(qp, options=OPTIONS["xla"]), _index(batch, i))
+        _assert_same(_solve(qp, options=OPTIONS["xla"]), _index(batch, i), qp)
 
 
 @needs_native

@@ -253,12 +253,10 @@ def _step_to_boundary(s: Array, ds: Array, lam: Array, dlam: Array) -> Array:
 
 
 def _scales(qp: OCPQP):
-    def amax(a):
-        return jnp.max(jnp.abs(a)) if a.size else jnp.zeros((), a.dtype)
-
+    """max(1, |b, d, x0|_inf) and max(1, |q, r|_inf), one reduction each."""
     one = jnp.ones((), qp.q.dtype)
-    primal = jnp.maximum(one, jnp.maximum(jnp.maximum(amax(qp.b), amax(qp.d)), amax(qp.x0)))
-    dual = jnp.maximum(one, jnp.maximum(amax(qp.q), amax(qp.r)))
+    primal = jnp.maximum(one, jnp.max(jnp.abs(_flat(qp.b, qp.d, qp.x0))))
+    dual = jnp.maximum(one, jnp.max(jnp.abs(_flat(qp.q, qp.r))))
     return primal, dual
 
 
@@ -364,9 +362,7 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
     ops = lq.operands(st.H, st.M, st.G if options.state_constraints else qp.D,
                       jnp.swapaxes(qp.A[1:], -1, -2))
 
-    data_ok = _all_finite(qp) & (
-        _all_finite(warm_start) if warm_start is not None else jnp.asarray(True)
-    )
+    data_ok = _all_finite((qp, warm_start))  # (None, the cold start, has no leaves)
     init = initial_iterate(qp, warm_start, options.warm_start_floor)
     init = jax.tree.map(lambda a: jnp.where(data_ok, a, jnp.zeros_like(a)), init)
 
