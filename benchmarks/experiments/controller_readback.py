@@ -4,15 +4,15 @@ session 18); the same with ``copy_to_host_async`` issued right after the dispatc
 and the output written by the program itself into pinned host memory ("pinned":
 ``controller.host_output_memory``, ``Controller``'s choice on a GPU since session 19):
 python -m benchmarks.experiments.controller_readback RICCATI [TICKS] [JSON] [SPECULATIVE]."""
-import json
 import sys
 import time
+from functools import partial
 
 import jax
-import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 from benchmarks import common  # noqa: E402
+from benchmarks.experiments import lockstep  # noqa: E402
 from nmpc_jax import controller  # noqa: E402
 
 ric = sys.argv[1]
@@ -51,28 +51,5 @@ def step(name, c, x):
     return out, (t1 - t0, t2 - t1, t3 - t2, t3 - t0)
 
 
-def on_tick(tick, record):
-    for name, c in ctrls.items():
-        result, times = step(name, c, tick.x0_64)
-        for k, v in zip(("dispatch", "wait", "readback", "total"), times):
-            record[f"{name}_{k}"] = 1e6 * v
-        record[f"{name}_ok"] = (int(result.status) == record["status"]
-                                and int(result.qp_iterations) == record["qp_iterations"])
-        record[f"{name}_u0"] = result.u0
-
-
-records = loop.run(ticks, warmup=10, on_tick=on_tick)
-out = {}
-for name in ctrls:
-    out[name] = {k: float(np.median([r[f"{name}_{k}"] for r in records]))
-                 for k in ("dispatch", "wait", "readback", "total")}
-    out[name]["total_min"] = float(np.min([r[f"{name}_total"] for r in records]))
-    out[name]["mismatches"] = int(sum(not r[f"{name}_ok"] for r in records))
-    out[name]["max_u0_difference_to_kept"] = float(max(
-        np.max(np.abs(r[f"{name}_u0"] - r["kept_u0"])) for r in records))
-    print(name, {k: round(v, 1) for k, v in out[name].items()})
-out["qp_iterations_median"] = float(np.median([r["qp_iterations"] for r in records]))
-out["machine"] = common.machine_info()
-if len(sys.argv) > 3:
-    with open(sys.argv[3], "w") as f:
-        json.dump(out, f, indent=1)
+lockstep.run(loop, {name: partial(step, name, c) for name, c in ctrls.items()}, ticks,
+             sys.argv[3] if len(sys.argv) > 3 else None)
