@@ -12,13 +12,10 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 from benchmarks import common  # noqa: E402
+from benchmarks.experiments import lockstep  # noqa: E402
 from nmpc_jax import controller  # noqa: E402
 
-ric = sys.argv[1]
-ticks = int(sys.argv[2]) if len(sys.argv) > 2 else 100
-spec = int(sys.argv[4]) if len(sys.argv) > 4 else 0
-loop = common.ClosedLoop(50, "float32", common.SolverConfig(
-    riccati=ric, speculative_iterations=spec).options())
+loop, ticks, path = lockstep.from_argv(sys.argv, 100)
 ctrl = loop.controller()
 keys = ("check", "stage", "dispatch", "wait", "readback", "total")
 
@@ -52,6 +49,6 @@ out["machine"] = common.machine_info()
 for k in keys:
     print(f"{k:9s} median {out[k]['median']:8.1f} us   min {out[k]['min']:8.1f} us")
 print("mismatches", out["mismatches"], "qp iterations median", out["qp_iterations_median"])
-if len(sys.argv) > 3:
-    with open(sys.argv[3], "w") as f:
+if path:
+    with open(path, "w") as f:
         json.dump(out, f, indent=1)

@@ -7,22 +7,16 @@ buffer itself, without the copy ("unstaged": its graphs then see a new input add
 tick): python -m benchmarks.experiments.controller_staging RICCATI [TICKS] [JSON]
 [SPECULATIVE]."""
 import sys
-import time
 from functools import partial
 
 import jax
 from jax.sharding import SingleDeviceSharding
 
 jax.config.update("jax_enable_x64", True)
-from benchmarks import common  # noqa: E402
 from benchmarks.experiments import lockstep  # noqa: E402
 from nmpc_jax import controller  # noqa: E402
 
-ric = sys.argv[1]
-ticks = int(sys.argv[2]) if len(sys.argv) > 2 else 60
-spec = int(sys.argv[4]) if len(sys.argv) > 4 else 0
-loop = common.ClosedLoop(50, "float32", common.SolverConfig(
-    riccati=ric, speculative_iterations=spec).options())
+loop, ticks, path = lockstep.from_argv(sys.argv, 60)
 dev = jax.devices()[0]
 on_device = SingleDeviceSharding(dev)
 pinned = SingleDeviceSharding(dev, memory_kind="pinned_host")
@@ -50,16 +44,12 @@ def unstaged(c, x):
 
 
 def step(stage, c, x):
-    t0 = time.perf_counter()
-    state = stage(c, x)
-    c._carry, c._out = c._tick(c._carry, c._out, c._data, state)
-    c._pending = True
-    t1 = time.perf_counter()
-    c.ready()
-    t2 = time.perf_counter()
-    out = c.result()
-    t3 = time.perf_counter()
-    return out, (t1 - t0, t2 - t1, t3 - t2, t3 - t0)
+    def dispatch():
+        state = stage(c, x)
+        c._carry, c._out = c._tick(c._carry, c._out, c._data, state)
+        c._pending = True
+
+    return lockstep.timed(c, dispatch)
 
 
 variants = {"kept": stage_kept, "device_put": stage_device_put, "pinned_input": stage_pinned,
@@ -69,4 +59,4 @@ if controller.host_output_memory(dev) is None:  # no pinned host memory here (CP
     del variants["pinned_input"]
 lockstep.run(loop, {name: partial(step, stage, loop.controller())
                     for name, stage in variants.items()}, ticks,
-             sys.argv[3] if len(sys.argv) > 3 else None)
+             path)

@@ -3,12 +3,37 @@ each tick, every variant runs the tick's state; its dispatch, wait, read-back an
 times are recorded, and its output is checked against the loop's own tick (status, QP
 iterations) and against the first variant's force."""
 import json
+import time
 
 import numpy as np
 
 from benchmarks import common
 
 PHASES = ("dispatch", "wait", "readback", "total")
+
+
+def from_argv(argv: list[str], default_ticks: int):
+    """The controller experiments' arguments RICCATI [TICKS] [JSON] [SPECULATIVE]: the HyQ closed
+    loop at N = 50 in float32 with that Riccati backend and ``speculative_iterations``, the
+    number of ticks and the JSON path (or None)."""
+    ticks = int(argv[2]) if len(argv) > 2 else default_ticks
+    spec = int(argv[4]) if len(argv) > 4 else 0
+    loop = common.ClosedLoop(50, "float32", common.SolverConfig(
+        riccati=argv[1], speculative_iterations=spec).options())
+    return loop, ticks, argv[3] if len(argv) > 3 else None
+
+
+def timed(ctrl, dispatch):
+    """``dispatch()`` (which starts ``ctrl``'s tick), then ``ctrl.ready()`` and
+    ``ctrl.result()``: (the TickOutput, the four phase times in s)."""
+    t0 = time.perf_counter()
+    dispatch()
+    t1 = time.perf_counter()
+    ctrl.ready()
+    t2 = time.perf_counter()
+    out = ctrl.result()
+    t3 = time.perf_counter()
+    return out, (t1 - t0, t2 - t1, t3 - t2, t3 - t0)
 
 
 def run(loop: common.ClosedLoop, variants: dict, ticks: int, path: str | None = None) -> dict:
