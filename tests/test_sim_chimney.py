@@ -9,6 +9,7 @@ trial as ``model.BoxGeometry``) and HyQ walking at a pallet pushed in front of i
 checked on the chimney trial (slow): it reproduces the logged plans.
 """
 
+import contextlib
 import math
 
 import jax
@@ -44,6 +45,21 @@ def _with_parked(box: terrain.Box):
     return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), one, _parked(3))
 
 
+@contextlib.contextmanager
+def _not_persisted():
+    """Programs compiled inside are not written to the session's persistent compilation cache.
+    This module's program is its own (no other test runs it), and on an AMD EPYC test machine
+    jaxlib 0.9.2 crashed twice (a segfault inside ``executable.serialize()``, called by the cache
+    write) serializing it late in the full suite, but not when the module ran alone."""
+    key = "jax_persistent_cache_min_compile_time_secs"
+    old = getattr(jax.config, key)
+    jax.config.update(key, math.inf)
+    try:
+        yield
+    finally:
+        jax.config.update(key, old)
+
+
 @pytest.fixture(scope="module")
 def scenario():
     m = model.box_scene(4)
@@ -68,8 +84,9 @@ def scenario():
     config = rollout.SimConfig(ticks=TICKS, log_every=5)
     run = rollout.make_rollout(m, config)
     stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
-    logs = jax.jit(jax.vmap(run))(stack([chimney, pallet]), stack(controllers))
-    logs = jax.tree.map(np.asarray, jax.block_until_ready(logs))
+    with _not_persisted():
+        logs = jax.jit(jax.vmap(run))(stack([chimney, pallet]), stack(controllers))
+        logs = jax.tree.map(np.asarray, jax.block_until_ready(logs))
     return dict(m=m, config=config, trials=[chimney, pallet], controllers=controllers,
                 maps=[chimney_map, seen_after], logs=[jax.tree.map(lambda a: a[i], logs)
                                                       for i in range(2)], moved=moved)
