@@ -175,6 +175,14 @@ def _offsets(length: int) -> list[int]:
     return offsets
 
 
+def _inner_levels(length: int) -> tuple[list[int], int]:
+    """The offsets of the levels between a scan's first (offset 1, merged with the kernel that
+    makes its operands) and its last (merged with the kernel that reads off its results), and
+    the last's offset: 0 where the first level is the last (length 1)."""
+    offsets = _offsets(length)
+    return offsets[1:-1], offsets[-1] if len(offsets) > 1 else 0
+
+
 def factorize(
     H: Array, h: Array, Q_N: Array, q_N: Array, M: Array, b: Array, unroll: int = 1,
     barrier: Barrier | None = None,
@@ -188,13 +196,12 @@ def factorize(
     mat = jax.ShapeDtypeStruct((N + 1, nx_p, nx_p), dt)
     vec = jax.ShapeDtypeStruct((N + 1, nx_p), dt)
     shapes = (mat, vec, mat, vec, mat)
-    offsets = _offsets(N)
+    middle, last = _inner_levels(N)
     elems = rp._call(_first_combine_kernel, shapes, *args, grid=(N + 1,), N=N, nx_p=nx_p, nu=nu,
                      n_real=nx, barrier=mode)
-    for offset in offsets[1:-1]:
+    for offset in middle:
         elems = rp._call(_combine_kernel, shapes, *elems, _offset(offset), grid=(N + 1,), N=N,
                          n_real=nx)
-    last = offsets[-1] if len(offsets) > 1 else 0
     outs = rp._call(_gains_kernel, rp._factor_shapes(N, nx_p, nu_p, dt), *args, *elems,
                     _offset(last), grid=(N,), N=N, nx_p=nx_p, nu=nu, n_real=nx, barrier=mode)
     return rp._factor_outputs(*outs, nx, nu)
@@ -263,16 +270,15 @@ def _affine_scan(Phi: Array, phi: Array, end: Array, reverse: bool) -> Array:
 def _pass_operands(M: Array, b: Array):
     """A vector pass's N, sizes (nx, nu, nx_p, nu_p), padded M and b, the shapes of its stage
     maps (Phi (N, nx_p, nx_p), phi (N, nx_p)) and of its values ((N + 1, nx_p), (N, nu_p)), and
-    the scan's offsets split as (first, middle levels, last: 0 where the first is the last)."""
+    its scan's inner levels (``_inner_levels``)."""
     N = b.shape[0]
     nx, nu, nx_p, nu_p = rp._sizes(rp._array(M))
     M_p = rp._or_pad(M, lambda a: rp._pad_M(a, nx, nx_p, nu_p))
     dt = b.dtype
     maps = (jax.ShapeDtypeStruct((N, nx_p, nx_p), dt), jax.ShapeDtypeStruct((N, nx_p), dt))
     values = (jax.ShapeDtypeStruct((N + 1, nx_p), dt), jax.ShapeDtypeStruct((N, nu_p), dt))
-    offsets = _offsets(N)
-    split = (offsets[1:-1], offsets[-1] if len(offsets) > 1 else 0)
-    return N, (nx, nu, nx_p, nu_p), M_p, rp._pad_axis(b, -1, nx_p), maps, values, split
+    return (N, (nx, nu, nx_p, nu_p), M_p, rp._pad_axis(b, -1, nx_p), maps, values,
+            _inner_levels(N))
 
 
 def _forward_map(s, M_ref, b_ref, K_ref, k_ref, nx_p):
