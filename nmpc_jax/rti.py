@@ -27,6 +27,7 @@ from nmpc_jax.integrators import Integrator
 from nmpc_jax.precision import full_precision
 from nmpc_jax.qp import IPMOptions, OCPQP, QPIterate, solve_qp
 from nmpc_jax.qp.ipm import default_tolerance
+from nmpc_jax.qp.reductions import all_over
 from nmpc_jax.types import NC, NU, NX, Array, OCPData, SolverStats, Status, Trajectory
 from nmpc_jax.validation import validate_ocp, validate_state, validate_trajectory
 
@@ -177,8 +178,7 @@ def feedback(
         qp = prepared.qp._replace(x0=x0 - lin.xs[0])
         sol = solve_qp(qp, prepared.warm_start, options.qp)
         candidate = Trajectory(xs=lin.xs + sol.iterate.x, us=lin.us + sol.iterate.u)
-        ok = _usable(sol.status) & jnp.all(jnp.isfinite(jnp.concatenate(  # one reduction
-            [jnp.ravel(candidate.xs), jnp.ravel(candidate.us)])))
+        ok = _usable(sol.status) & all_over(jnp.isfinite(candidate.xs), jnp.isfinite(candidate.us))
         status = jnp.where(
             ok | ~_usable(sol.status), sol.status, jnp.int32(Status.NONFINITE)
         ).astype(jnp.int32)

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 
 from nmpc_jax.precision import full_precision
 from nmpc_jax.qp import implicit, native, riccati
+from nmpc_jax.qp.reductions import all_over, max_over, min_over
 from nmpc_jax.qp.types import OCPQP, QPIterate, QPSolution
 from nmpc_jax.types import Array, SolverStats, Status
 
@@ -235,28 +236,27 @@ def max_step_to_boundary(v: Array, dv: Array) -> Array:
     """Largest alpha in (0, 1] with v + alpha dv >= 0 (v > 0)."""
     if v.size == 0:
         return jnp.ones((), v.dtype)
-    ratio = jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
-    return jnp.minimum(1.0, jnp.min(ratio))
+    return jnp.minimum(1.0, jnp.min(_boundary_ratio(v, dv)))
 
 
-def _flat(*arrays: Array) -> Array:
-    """The arrays raveled into one vector.  One min / max / all over it is one GPU kernel where
-    one per array is one each (a single robot's IPM iteration is bound by kernel count), and
-    gives the same value exactly."""
-    return jnp.concatenate([jnp.ravel(a) for a in arrays])
+def _boundary_ratio(v: Array, dv: Array) -> Array:
+    """-v / dv where dv < 0, else inf: the step at which each v + alpha dv reaches 0."""
+    return jnp.where(dv < 0, -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
 
 
 def _step_to_boundary(s: Array, ds: Array, lam: Array, dlam: Array) -> Array:
     """Largest alpha in (0, 1] that keeps both s and lam >= 0: the smaller of the two
     ``max_step_to_boundary``, in one reduction."""
-    return max_step_to_boundary(_flat(s, lam), _flat(ds, dlam))
+    if s.size == 0:
+        return jnp.ones((), s.dtype)
+    return jnp.minimum(1.0, min_over(_boundary_ratio(s, ds), _boundary_ratio(lam, dlam)))
 
 
 def _scales(qp: OCPQP):
     """max(1, |b, d, x0|_inf) and max(1, |q, r|_inf), one reduction each."""
     one = jnp.ones((), qp.q.dtype)
-    primal = jnp.maximum(one, jnp.max(jnp.abs(_flat(qp.b, qp.d, qp.x0))))
-    dual = jnp.maximum(one, jnp.max(jnp.abs(_flat(qp.q, qp.r))))
+    primal = jnp.maximum(one, max_over(jnp.abs(qp.b), jnp.abs(qp.d), jnp.abs(qp.x0)))
+    dual = jnp.maximum(one, max_over(jnp.abs(qp.q), jnp.abs(qp.r)))
     return primal, dual
 
 
@@ -288,7 +288,7 @@ def _all_finite(tree) -> Array:
     leaves = [a for a in jax.tree.leaves(tree) if a.size]
     if not leaves:
         return jnp.asarray(True)
-    return jnp.all(jnp.isfinite(_flat(*leaves)))  # one reduction (float leaves promote exactly)
+    return all_over(*[jnp.isfinite(a) for a in leaves])  # one reduction
 
 
 def initial_iterate(qp: OCPQP, warm_start: QPIterate | None, floor: float) -> QPIterate:
@@ -368,7 +368,7 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
 
     def measure(it: QPIterate):
         it, res, stationarity = _measure(qp, st, it, unroll, lq, ops.Phi)
-        primal = jnp.max(jnp.abs(_flat(res.r_dyn, res.r_c) if nc_total else res.r_dyn))
+        primal = max_over(jnp.abs(res.r_dyn), *([jnp.abs(res.r_c)] if nc_total else []))
         # Largest single s * lambda (not the mean), so every constraint meets the tolerance.
         comp = jnp.max(it.s * it.lam) if nc_total else jnp.zeros((), dtype)
         return it, res, SolverStats(
@@ -449,7 +449,7 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
         if nc_total:
             # lam > c_d or s > c_p, in one reduction (x - c > 0 exactly when x > c).
             thr = options.infeasibility_threshold
-            diverged = jnp.max(_flat(new.lam - thr * dual_scale, new.s - thr * primal_scale)) > 0
+            diverged = max_over(new.lam - thr * dual_scale, new.s - thr * primal_scale) > 0
         fail = failure_status(factor_ok, new_ok, diverged)
         keep_old = fail != _RUNNING
         it_next = jax.tree.map(lambda a, b: jnp.where(keep_old, a, b), it, new)
