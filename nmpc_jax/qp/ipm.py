@@ -26,7 +26,7 @@ import jax.numpy as jnp
 
 from nmpc_jax.precision import full_precision
 from nmpc_jax.qp import implicit, native, riccati
-from nmpc_jax.qp.reductions import all_over, maxima, min_over
+from nmpc_jax.qp.reductions import all_over, max_over, min_over
 from nmpc_jax.qp.types import OCPQP, QPIterate, QPSolution
 from nmpc_jax.types import Array, SolverStats, Status
 
@@ -229,7 +229,7 @@ def _measure(qp: OCPQP, st: _Stacked, it: QPIterate, unroll: int, lq=riccati, Ph
     grad_n = qp.Q[-1] @ it.x[-1] + qp.q[-1]
     pi = _costates(qp, grad[:, :nx], it.lam, it.x[-1], unroll, lq, Phi)
     stat_u = grad[:, nx:] + _mtv(qp.B, pi) - _mtv(qp.D, it.lam)
-    return it._replace(pi=pi), _Measure(r_dyn, r_c, grad, grad_n), stat_u
+    return it._replace(pi=pi), _Measure(r_dyn, r_c, grad, grad_n), jnp.max(jnp.abs(stat_u))
 
 
 def max_step_to_boundary(v: Array, dv: Array) -> Array:
@@ -246,18 +246,18 @@ def _boundary_ratio(v: Array, dv: Array) -> Array:
 
 def _step_to_boundary(s: Array, ds: Array, lam: Array, dlam: Array) -> Array:
     """Largest alpha in (0, 1] that keeps both s and lam >= 0: the smaller of the two
-    ``max_step_to_boundary``, in one reduction."""
+    ``max_step_to_boundary``, as one ``min_over``."""
     if s.size == 0:
         return jnp.ones((), s.dtype)
     return jnp.minimum(1.0, min_over(_boundary_ratio(s, ds), _boundary_ratio(lam, dlam)))
 
 
 def _scales(qp: OCPQP):
-    """max(1, |b, d, x0|_inf) and max(1, |q, r|_inf), in one reduction."""
-    primal, dual = maxima((jnp.abs(qp.b), jnp.abs(qp.d), jnp.abs(qp.x0)),
-                          (jnp.abs(qp.q), jnp.abs(qp.r)))
+    """max(1, |b, d, x0|_inf) and max(1, |q, r|_inf), one ``max_over`` each."""
     one = jnp.ones((), qp.q.dtype)
-    return jnp.maximum(one, primal).astype(qp.q.dtype), jnp.maximum(one, dual).astype(qp.q.dtype)
+    primal = jnp.maximum(one, max_over(jnp.abs(qp.b), jnp.abs(qp.d), jnp.abs(qp.x0)))
+    dual = jnp.maximum(one, max_over(jnp.abs(qp.q), jnp.abs(qp.r)))
+    return primal, dual
 
 
 def failure_status(factorization_ok: Array, iterate_ok: Array, diverged: Array) -> Array:
@@ -288,7 +288,7 @@ def _all_finite(tree) -> Array:
     leaves = [a for a in jax.tree.leaves(tree) if a.size]
     if not leaves:
         return jnp.asarray(True)
-    return all_over(*[jnp.isfinite(a) for a in leaves])  # one reduction
+    return all_over(*[jnp.isfinite(a) for a in leaves])
 
 
 def initial_iterate(qp: OCPQP, warm_start: QPIterate | None, floor: float) -> QPIterate:
@@ -367,12 +367,10 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
     init = jax.tree.map(lambda a: jnp.where(data_ok, a, jnp.zeros_like(a)), init)
 
     def measure(it: QPIterate):
-        it, res, stat_u = _measure(qp, st, it, unroll, lq, ops.Phi)
-        # The three residuals in one reduction.  Complementarity is the largest single
-        # s * lambda (not the mean), so every constraint meets the tolerance.
-        primal, comp, stationarity = maxima(
-            (jnp.abs(res.r_dyn), jnp.abs(res.r_c)), (it.s * it.lam,), (jnp.abs(stat_u),))
-        comp = jnp.maximum(comp, 0.0)  # (-inf without constraints)
+        it, res, stationarity = _measure(qp, st, it, unroll, lq, ops.Phi)
+        primal = max_over(jnp.abs(res.r_dyn), *([jnp.abs(res.r_c)] if nc_total else []))
+        # Largest single s * lambda (not the mean), so every constraint meets the tolerance.
+        comp = jnp.max(it.s * it.lam) if nc_total else jnp.zeros((), dtype)
         return it, res, SolverStats(
             iterations=jnp.zeros((), jnp.int32),
             primal_residual=primal.astype(dtype),
@@ -445,13 +443,14 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
             lam=it.lam + alpha * dlam,
             s=it.s + alpha * ds,
         )
-        # The three failure tests in one reduction: a non-finite factor, a non-finite iterate,
-        # and lam > c_d or s > c_p (x - c > 0 exactly when x > c).
-        thr = options.infeasibility_threshold
-        bad_factor, bad_iterate, excess = maxima(
-            (~jnp.isfinite(factor.L_inv),), [~jnp.isfinite(a) for a in new],
-            (new.lam - thr * dual_scale, new.s - thr * primal_scale))
-        fail = failure_status(bad_factor <= 0, bad_iterate <= 0, excess > 0)
+        factor_ok = jnp.all(jnp.isfinite(factor.L_inv))
+        new_ok = _all_finite(new)
+        diverged = jnp.asarray(False)
+        if nc_total:
+            # lam > c_d or s > c_p, as one max_over (x - c > 0 exactly when x > c).
+            thr = options.infeasibility_threshold
+            diverged = max_over(new.lam - thr * dual_scale, new.s - thr * primal_scale) > 0
+        fail = failure_status(factor_ok, new_ok, diverged)
         keep_old = fail != _RUNNING
         it_next = jax.tree.map(lambda a, b: jnp.where(keep_old, a, b), it, new)
         it_next, res_next, new_stats = measure(it_next)
