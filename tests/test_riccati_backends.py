@@ -107,16 +107,17 @@ def test_sweeps_take_loop_operands(size, split, backend):
     Phi = jnp.swapaxes(qp.A[1:], -1, -2)
     phi = jnp.asarray(rng.standard_normal((N - 1, nx)))
 
-    def sweeps(H_, M_, G_, Phi_):
-        f, v = lq.factorize(H_, h, qp.Q[-1], qp.q[-1], M_, qp.b,
+    def sweeps(H_, M_, G_, Phi_, QN_, x0_):
+        f, v = lq.factorize(H_, h, QN_, qp.q[-1], M_, qp.b,
                             barrier=riccati.Barrier(G_, sigma))
         w = lq.solve_vector(f, 2.0 * h, qp.q[-1], M_, qp.b)
-        xs, us = lq.forward(f, w, M_, qp.b, qp.x0)
+        xs, us = lq.forward(f, w, M_, qp.b, x0_)
         return f.P, f.L_inv, f.K, v.p, v.k, w.p, w.k, xs, us, lq.affine_backward(
             Phi_, phi, qp.x0[:nx])
 
-    raw = jax.jit(sweeps)(H, M, G, Phi)
-    hoisted = jax.jit(lambda *a: sweeps(*lq.operands(*a)))(H, M, G, Phi)
+    blocks = (H, M, G, Phi, qp.Q[-1], qp.x0)
+    raw = jax.jit(sweeps)(*blocks)
+    hoisted = jax.jit(lambda *a: sweeps(*lq.operands(*a)))(*blocks)
     for a, b in zip(hoisted, raw):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 

@@ -360,7 +360,7 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
     # The blocks fixed over the iterations, in the backend's form, made here once (outside the
     # while loop; the fused GPU kernels take them padded).
     ops = lq.operands(st.H, st.M, st.G if options.state_constraints else qp.D,
-                      jnp.swapaxes(qp.A[1:], -1, -2))
+                      jnp.swapaxes(qp.A[1:], -1, -2), qp.Q[-1], jnp.zeros_like(qp.x0))
 
     data_ok = _all_finite((qp, warm_start))  # (None, the cold start, has no leaves)
     init = initial_iterate(qp, warm_start, options.warm_start_floor)
@@ -402,7 +402,7 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
             vec = lq.solve_vector(
                 factor, step_gradient(it, res, target), res.grad_n, ops.M, res.r_dyn, unroll
             )
-        dx, du = lq.forward(factor, vec, ops.M, res.r_dyn, jnp.zeros_like(qp.x0), unroll)
+        dx, du = lq.forward(factor, vec, ops.M, res.r_dyn, ops.x0, unroll)
         ds, dlam = slack_step(it, dx[:-1], du, res, target)
         return dx, du, ds, dlam
 
@@ -417,7 +417,7 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
         # vector pass.
         zero = jnp.zeros_like(it.s)
         factor, vec = lq.factorize(
-            ops.H, step_gradient(it, res, zero), qp.Q[-1], res.grad_n, ops.M, res.r_dyn, unroll,
+            ops.H, step_gradient(it, res, zero), ops.Q_N, res.grad_n, ops.M, res.r_dyn, unroll,
             barrier=barrier,
         )
         _, _, ds_aff, dlam_aff = direction(factor, it, res, zero, vec)

@@ -61,19 +61,22 @@ class Barrier(NamedTuple):
 
 class LoopOperands(NamedTuple):
     """A QP solve's stage blocks that stay fixed over its iterations, in the form the sweeps
-    take (``operands``): H (N, n, n), M (N, nx, n), the barrier rows G (N, nc, n - lo) and the
-    costate recursion's Phi = A_{1:}^T (N - 1, nx, nx)."""
+    take (``operands``): H (N, n, n), M (N, nx, n), the barrier rows G (N, nc, n - lo), the
+    costate recursion's Phi = A_{1:}^T (N - 1, nx, nx), the terminal cost Q_N (nx, nx) and the
+    forward pass's initial state x0 (nx,) (the IPM's Newton steps all start at dx_0 = 0)."""
 
     H: Array
     M: Array
     G: Array
     Phi: Array
+    Q_N: Array
+    x0: Array
 
 
-def operands(H: Array, M: Array, G: Array, Phi: Array) -> LoopOperands:
+def operands(H: Array, M: Array, G: Array, Phi: Array, Q_N: Array, x0: Array) -> LoopOperands:
     """The sweeps' forms of a solve's fixed blocks, made once before its iteration loop: here the
     arrays themselves (``riccati_pallas`` pads them once instead of in every sweep)."""
-    return LoopOperands(H, M, G, Phi)
+    return LoopOperands(H, M, G, Phi, Q_N, x0)
 
 
 def with_barrier(H: Array, barrier: Barrier | None) -> Array:

@@ -404,14 +404,17 @@ def _padded_barrier(barrier: Barrier, nx: int, nx_p: int, nu_p: int, n: int):
     return mode, (*blocks, _pad_axis(barrier.sigma, -1, _padded(G.shape[-2])))
 
 
-def operands(H: Array, M: Array, G: Array, Phi: Array) -> LoopOperands:
+def operands(H: Array, M: Array, G: Array, Phi: Array, Q_N: Array, x0: Array) -> LoopOperands:
     """``riccati.operands``: the fixed blocks with their padded forms, made once per solve (the
-    sweeps of an IPM iteration then pad only its vectors)."""
+    sweeps of an IPM iteration then pad only its vectors; XLA does not hoist a pad of a
+    loop-invariant array out of the while loop, the tick's optimised HLO of session 20 showed
+    Q_N's and the zero x0's padded in every iteration)."""
     nx, _, nx_p, nu_p = _sizes(M)
     return LoopOperands(
         H=Padded(H, _pad_H(H, nx, nx_p, nu_p)), M=Padded(M, _pad_M(M, nx, nx_p, nu_p)),
         G=Padded(G, _barrier_blocks(G, nx, nx_p, nu_p, H.shape[-1])),
-        Phi=Padded(Phi, _pad_square(Phi)))
+        Phi=Padded(Phi, _pad_square(Phi)), Q_N=Padded(Q_N, _pad_square(Q_N)),
+        x0=Padded(x0, _pad_axis(x0, -1, nx_p)))
 
 
 def _factor_operands(H, h, Q_N, q_N, M, b, barrier):
@@ -425,7 +428,7 @@ def _factor_operands(H, h, Q_N, q_N, M, b, barrier):
         H = with_barrier(_array(H), barrier._replace(G=_array(barrier.G)))
     H_p = _or_pad(H, lambda a: _pad_H(a, nx, nx_p, nu_p))
     h_p = _pad_z(h, -1, nx, nx_p, nu_p)
-    QN_p = _pad_axis(_pad_axis(Q_N, -1, nx_p), -2, nx_p)
+    QN_p = _or_pad(Q_N, lambda a: _pad_axis(_pad_axis(a, -1, nx_p), -2, nx_p))
     qN_p = _pad_axis(q_N, -1, nx_p)
     M_p = _or_pad(M, lambda a: _pad_M(a, nx, nx_p, nu_p))
     b_p = _pad_axis(b, -1, nx_p)
@@ -491,7 +494,7 @@ def forward(
     """``riccati.forward`` as one kernel: states (N + 1, nx) and inputs (N, nu)."""
     del unroll
     xs, us, _, _ = _vector_sweep(_forward_kernel, M, b, lambda nx, nx_p, nu_p: (
-        factor.K_pad, vector.k_pad, _pad_axis(x0, -1, nx_p)))
+        factor.K_pad, vector.k_pad, _or_pad(x0, lambda a: _pad_axis(a, -1, nx_p))))
     return xs, us
 
 

@@ -320,7 +320,7 @@ def forward(
     first level and the inputs inside its last."""
     del unroll
     N, (nx, nu, nx_p, nu_p), M_p, b_p, maps, values, (middle, last) = _pass_operands(M, b)
-    x0_p = rp._pad_axis(x0, -1, nx_p)
+    x0_p = rp._or_pad(x0, lambda a: rp._pad_axis(a, -1, nx_p))
     Phi, phi = rp._call(_forward_first_kernel, maps, M_p, b_p, factor.K_pad, vector.k_pad, x0_p,
                         grid=(N,), N=N, nx_p=nx_p)
     Phi, phi = _affine_levels(Phi, phi, x0_p, middle, reverse=False)
