@@ -49,8 +49,9 @@ def _with_parked(box: terrain.Box):
 def _not_persisted():
     """Programs compiled inside are not written to the session's persistent compilation cache.
     This module's program is its own (no other test runs it), and on an AMD EPYC test machine
-    jaxlib 0.9.2 crashed twice (a segfault inside ``executable.serialize()``, called by the cache
-    write) serializing it late in the full suite, but not when the module ran alone."""
+    jaxlib 0.9.2 crashed three times (sessions 19-20: a segfault inside
+    ``executable.serialize()``, called by the cache write) serializing it late in the full
+    suite, but not when the module ran alone (also not with a 1 MiB main-thread stack)."""
     key = "jax_persistent_cache_min_compile_time_secs"
     old = getattr(jax.config, key)
     jax.config.update(key, math.inf)

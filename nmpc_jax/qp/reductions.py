@@ -43,6 +43,8 @@ def _over(reduce, combine, doc):
     return over
 
 
-max_over = _over(jnp.max, jnp.maximum, "The largest element of the arrays (empty ones ignored; not all empty).")
-min_over = _over(jnp.min, jnp.minimum, "The smallest element of the arrays (empty ones ignored; not all empty).")
-all_over = _over(jnp.all, jnp.logical_and, "Whether every element of the arrays is true (empty ones ignored; not all empty).")
+_IGNORED = "(empty ones ignored; not all empty)"
+max_over = _over(jnp.max, jnp.maximum, f"The largest element of the arrays {_IGNORED}.")
+min_over = _over(jnp.min, jnp.minimum, f"The smallest element of the arrays {_IGNORED}.")
+all_over = _over(jnp.all, jnp.logical_and,
+                 f"Whether every element of the arrays is true {_IGNORED}.")
