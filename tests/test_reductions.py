@@ -9,8 +9,7 @@ import pytest
 
 from nmpc_jax.qp.reductions import all_over, max_over, min_over
 
-CASES = [(max_over, np.max, np.maximum), (min_over, np.min, np.minimum),
-         (all_over, np.all, np.logical_and)]
+CASES = [(max_over, np.max), (min_over, np.min), (all_over, np.all)]
 
 
 def _arrays(rng, fn, batch=()):
@@ -21,16 +20,16 @@ def _arrays(rng, fn, batch=()):
     return arrays
 
 
-@pytest.mark.parametrize("fn,np_reduce,np_combine", CASES)
-def test_one_robot_equals_numpy(fn, np_reduce, np_combine):
+@pytest.mark.parametrize("fn,np_reduce", CASES)
+def test_one_robot_equals_numpy(fn, np_reduce):
     rng = np.random.default_rng(0)
     arrays = _arrays(rng, fn)
     expected = np_reduce(np.concatenate([a.ravel() for a in arrays]))
     assert np.asarray(jax.jit(fn)(*arrays)) == expected
 
 
-@pytest.mark.parametrize("fn,np_reduce,np_combine", CASES)
-def test_batch_equals_each_robot_and_makes_no_concatenation(fn, np_reduce, np_combine):
+@pytest.mark.parametrize("fn,np_reduce", CASES)
+def test_batch_equals_each_robot_and_makes_no_concatenation(fn, np_reduce):
     rng = np.random.default_rng(1)
     B = 6
     batched = _arrays(rng, fn, (B,))

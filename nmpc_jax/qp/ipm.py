@@ -368,7 +368,7 @@ def _solve_qp_xla(qp: OCPQP, warm_start: QPIterate | None, options: IPMOptions) 
 
     def measure(it: QPIterate):
         it, res, stationarity = _measure(qp, st, it, unroll, lq, ops.Phi)
-        primal = max_over(jnp.abs(res.r_dyn), *([jnp.abs(res.r_c)] if nc_total else []))
+        primal = max_over(jnp.abs(res.r_dyn), jnp.abs(res.r_c))  # (r_c empty without constraints)
         # Largest single s * lambda (not the mean), so every constraint meets the tolerance.
         comp = jnp.max(it.s * it.lam) if nc_total else jnp.zeros((), dtype)
         return it, res, SolverStats(

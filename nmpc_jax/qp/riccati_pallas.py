@@ -428,7 +428,7 @@ def _factor_operands(H, h, Q_N, q_N, M, b, barrier):
         H = with_barrier(_array(H), barrier._replace(G=_array(barrier.G)))
     H_p = _or_pad(H, lambda a: _pad_H(a, nx, nx_p, nu_p))
     h_p = _pad_z(h, -1, nx, nx_p, nu_p)
-    QN_p = _or_pad(Q_N, lambda a: _pad_axis(_pad_axis(a, -1, nx_p), -2, nx_p))
+    QN_p = _or_pad(Q_N, _pad_square)
     qN_p = _pad_axis(q_N, -1, nx_p)
     M_p = _or_pad(M, lambda a: _pad_M(a, nx, nx_p, nu_p))
     b_p = _pad_axis(b, -1, nx_p)
