@@ -272,18 +272,19 @@ def maximize_mobility(
         ranges = mobility_ranges(leg, reading, bounds=bounds)
     plane = [bounds[0], (0.0, 0.0), bounds[2]]
     step = resolution
-    points = _box_grid(plane, step)
-    for level in range(refinements + 1):
-        if level > 0:
-            step = step / 5.0
-            centre = np.asarray(best)
-            window = [
-                (max(lo, c - 5 * step), min(hi, c + 5 * step))
-                for (lo, hi), c in zip(plane, centre)
-            ]
-            points = _box_grid(window, step)
+    def best_of(points):
         m_f, _, _, _ = mobility_factor(points, leg, ranges, reading, beta=beta, gamma=gamma)
-        best = points[jnp.argmax(m_f)]
+        return points[jnp.argmax(m_f)]
+
+    best = best_of(_box_grid(plane, step))
+    for _ in range(refinements):
+        step = step / 5.0
+        centre = np.asarray(best)
+        window = [
+            (max(lo, c - 5 * step), min(hi, c + 5 * step))
+            for (lo, hi), c in zip(plane, centre)
+        ]
+        best = best_of(_box_grid(window, step))
     m_f, v, e, _ = mobility_factor(best, leg, ranges, reading, beta=beta, gamma=gamma)
     return MobilityMaximum(best, m_f, v, e)
 

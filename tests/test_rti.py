@@ -149,8 +149,8 @@ def _with(stage=None, model=None, weights=None, base_ocp=None):
         (lambda o: _with(model=o.model._replace(mass=-o.model.mass), base_ocp=o), "mass"),
         (lambda o: _with(model=o.model._replace(dt=0.0 * o.model.dt), base_ocp=o), "dt"),
         (lambda o: _with(model=o.model._replace(inertia=-o.model.inertia), base_ocp=o), "inertia"),
-        (lambda o: _with(stage=o.stage._replace(friction_coefficient=0.0 * o.stage.friction_coefficient),
-                         base_ocp=o), "friction"),
+        (lambda o: _with(stage=o.stage._replace(
+            friction_coefficient=0.0 * o.stage.friction_coefficient), base_ocp=o), "friction"),
         (lambda o: _with(stage=o.stage._replace(force_max=o.stage.force_min), base_ocp=o),
          "force_max"),
         (lambda o: _with(stage=o.stage._replace(foot_positions=o.stage.foot_positions[:, :3]),
