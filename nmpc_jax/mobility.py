@@ -272,6 +272,7 @@ def maximize_mobility(
         ranges = mobility_ranges(leg, reading, bounds=bounds)
     plane = [bounds[0], (0.0, 0.0), bounds[2]]
     step = resolution
+
     def best_of(points):
         m_f, _, _, _ = mobility_factor(points, leg, ranges, reading, beta=beta, gamma=gamma)
         return points[jnp.argmax(m_f)]
