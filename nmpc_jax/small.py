@@ -22,4 +22,3 @@ def mv(m: Array, v: Array) -> Array:
 def vm(v: Array, m: Array) -> Array:
     """v @ m (v (..., a), m (..., a, b))."""
     return jnp.sum(v[..., :, None] * m, axis=-2)
-

@@ -4,13 +4,12 @@ its cost per IPM iteration), ``feedback`` and the fused ``rti_step``:
 taskset -c 0 python -m benchmarks.experiments.step_split [WARMUP_TICKS] [REPEATS]."""
 import dataclasses
 import sys
-import time
+from functools import partial
 
 import jax
-import numpy as np
 
 jax.config.update("jax_enable_x64", True)
-from benchmarks import common  # noqa: E402
+from benchmarks import common, phases  # noqa: E402
 from nmpc_jax import rti  # noqa: E402
 from nmpc_jax.qp.ipm import solve_qp  # noqa: E402
 
@@ -25,14 +24,9 @@ solve = jax.jit(solve_qp, static_argnames="options")
 linearize = jax.jit(rti.linearize, static_argnames="options")
 
 
-def median_us(f, *args, **kwargs):
-    jax.block_until_ready(f(*args, **kwargs))
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(f(*args, **kwargs))
-        times.append(time.perf_counter() - t)
-    return round(float(np.median(times)) * 1e6)
+def median_us(f, *args, **static):
+    """Median of ``repeats`` ready calls after one (``phases._times``), in whole µs."""
+    return round(phases._times(partial(f, **static), *args, repeats=repeats)["median_us"])
 
 
 print("linearize", median_us(linearize, tick.ocp, tick.state.trajectory, options=options))
