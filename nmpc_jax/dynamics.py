@@ -5,7 +5,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from nmpc_jax import small
 from nmpc_jax.precision import full_precision
 from nmpc_jax.rotations import euler_rates_from_body_omega, rotation_matrix
 from nmpc_jax.types import Array, RobotParams
@@ -17,7 +16,7 @@ def inverse_3x3(m: Array) -> Array:
     cof = jnp.stack(
         [jnp.cross(m[1], m[2]), jnp.cross(m[2], m[0]), jnp.cross(m[0], m[1])], axis=-1
     )
-    return cof / jnp.sum(m[0] * cof[:, 0])
+    return cof / jnp.dot(m[0], cof[:, 0])
 
 
 @full_precision
@@ -41,8 +40,8 @@ def srbd_dynamics(
         # (3b) in the CoM frame: I w_dot + w x I w = sum delta_i C p_cf,i x C f_i, which is
         # C (sum delta_i p_cf,i x f_i): a rotation commutes with the cross product, so the
         # world-frame torque is rotated once instead of the 8 levers and forces.
-        torque = small.vm(jnp.sum(jnp.cross(foot_positions - p, forces), axis=0), rot)
-        inertia_omega = small.mv(params.inertia, omega)
-        omega_dot = small.mv(inverse_3x3(params.inertia), torque - jnp.cross(omega, inertia_omega))
+        torque = jnp.sum(jnp.cross(foot_positions - p, forces), axis=0) @ rot
+        inertia_omega = params.inertia @ omega
+        omega_dot = inverse_3x3(params.inertia) @ (torque - jnp.cross(omega, inertia_omega))
         euler_dot = euler_rates_from_body_omega(euler, omega)
         return jnp.concatenate([v, v_dot, euler_dot, omega_dot])

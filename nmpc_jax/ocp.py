@@ -32,7 +32,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nmpc_jax import small
 from nmpc_jax.dynamics import srbd_dynamics
 from nmpc_jax.integrators import Integrator, discretize, discretize_with_jacobians
 from nmpc_jax.robot import hyq_params
@@ -151,7 +150,7 @@ def make_stage_data(
 
 def hip_to_foot(x: Array, foot_positions: Array, hip_offsets: Array) -> Array:
     """C p_hf,i = R(Phi)^T (p_f,i - p_c) - C p_ch,i for the four legs  (4, 3)."""
-    return small.vm(foot_positions - x[0:3], rotation_matrix(x[6:9])) - hip_offsets
+    return (foot_positions - x[0:3]) @ rotation_matrix(x[6:9]) - hip_offsets
 
 
 def _mobility_residual(x: Array, model: ModelData, stage: StageData) -> Array:
