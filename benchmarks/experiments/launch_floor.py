@@ -1,0 +1,197 @@
+"""What a controller tick's structure costs on this device without its arithmetic, and the tick
+it predicts against the measured one (untraced, host clock, medians):
+
+- ``chain``: programs of K kernels that do little but depend on each other (a (50, 24) array
+  updated by its own sum, so each step is a reduction XLA cannot fuse with the next, as most of
+  the tick's kernels are), on a donated buffer as the controller's are: the call's fixed cost and
+  the cost per kernel (K counted in the optimised HLO);
+- ``while``: a ``lax.while_loop`` whose trip count is a device value (so, as the IPM's, the host
+  learns when to stop only after each trip), its body K such kernels: the cost per trip beyond
+  its kernels;
+- ``host``: staging a numpy state into the kept input buffer (``controller._stage``) and reading
+  a 14-float device array back;
+- ``tick``: the controller tick of the latency benchmark (HyQ, N = 50, float32), its kernels
+  counted in its optimised HLO (outside the IPM's while loop, and per trip), timed over TICKS
+  ticks in the closed loop and fitted against its IPM iterations.
+
+The prediction is staging + the call's fixed cost + the tick's kernels outside the loop + per
+IPM iteration (a trip + the body's kernels) + the read-back; where it meets the measured tick,
+the tick costs what its kernel count costs, and the arithmetic is not what is left to cut:
+python -m benchmarks.experiments.launch_floor RICCATI [TICKS] [JSON]."""
+import json
+import re
+import sys
+import time
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+from benchmarks import common  # noqa: E402
+from benchmarks.experiments import lockstep  # noqa: E402
+from nmpc_jax import controller  # noqa: E402
+
+REPEATS = int(__import__("os").environ.get("LAUNCH_FLOOR_REPEATS", 300))
+CHAIN = (1, 16, 64, 128, 256)
+TRIPS = (1, 2, 4, 8)
+BODIES = (1, 64)
+# HLO instructions that are no kernel of their own
+_NOT_KERNELS = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast", "while",
+                "opt-barrier", "after-all", "partition-id", "replica-id"}
+
+
+def _computations(hlo: str) -> tuple[dict[str, list[str]], str]:
+    comps, cur, entry = {}, None, None
+    for line in hlo.split("\n"):
+        head = re.match(r"^(ENTRY )?%?([\w.\-]+) .*\{$", line)
+        if head:
+            cur = head.group(2)
+            comps[cur] = []
+            if head.group(1):
+                entry = cur
+        elif cur and line.startswith("  "):
+            comps[cur].append(line)
+    return comps, entry
+
+
+def _kernels(lines: list[str]) -> int:
+    ops = (re.search(r"= \S+ ([\w\-]+)\(", line) for line in lines)
+    return sum(1 for op in ops if op and op.group(1) not in _NOT_KERNELS)
+
+
+def kernel_counts(hlo: str) -> dict:
+    """Kernels of an optimised HLO module's entry (not counting its while loops), and of each
+    while loop's trip (body plus condition), outermost loops only."""
+    comps, entry = _computations(hlo)
+    trips = []
+    for line in comps[entry]:
+        if " while(" in line:
+            body = re.search(r"body=%?([\w.\-]+)", line).group(1)
+            cond = re.search(r"condition=%?([\w.\-]+)", line).group(1)
+            trips.append(_kernels(comps[body]) + _kernels(comps[cond]))
+    return {"outside_loops": _kernels(comps[entry]), "per_trip": trips}
+
+
+def _median_us(fn, *args) -> float:
+    out = []
+    for _ in range(REPEATS):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        out.append(time.perf_counter() - t0)
+    return 1e6 * float(np.median(out))
+
+
+def _chain(x, k: int):
+    for _ in range(k):
+        x = x * 0.999 + 1e-6 * jnp.sum(x)
+    return x
+
+
+def _looped(x, trips, k: int):
+    def body(c):
+        return _chain(c[0], k), c[1] + 1
+    return jax.lax.while_loop(lambda c: c[1] < trips, body, (x, jnp.int32(0)))
+
+
+class _Donating:
+    """``fn`` on a buffer it donates to itself each call (its address is kept, as the
+    controller's carry)."""
+
+    def __init__(self, fn, x, *rest):
+        self.fn, self.x, self.rest = fn, x, rest
+        self.kernels = kernel_counts(fn.lower(x, *rest).compile().as_text())
+
+    def __call__(self):
+        out = self.fn(self.x, *self.rest)
+        self.x = out[0] if isinstance(out, tuple) else out
+        return self.x
+
+
+def _fit(x, y) -> tuple[float, float]:
+    a = np.c_[np.ones(len(x)), np.asarray(x, float)]
+    return tuple(float(v) for v in np.linalg.lstsq(a, np.asarray(y, float), rcond=None)[0])
+
+
+def synthetic() -> dict:
+    x = jnp.linspace(0.0, 1.0, 50 * 24, dtype=jnp.float32).reshape(50, 24)
+    chain = {}
+    for k in CHAIN:
+        prog = _Donating(jax.jit(partial(_chain, k=k), donate_argnums=0), x + 0)
+        chain[k] = {"kernels": prog.kernels["outside_loops"], "us": _median_us(prog)}
+    fixed, per_kernel = _fit([c["kernels"] for c in chain.values()],
+                             [c["us"] for c in chain.values()])
+    loops = {}
+    for k in BODIES:
+        rows = []
+        for trips in (0,) + TRIPS:
+            prog = _Donating(jax.jit(partial(_looped, k=k), donate_argnums=0), x + 0,
+                             jnp.int32(trips))
+            rows.append({"trips": trips, "kernels": prog.kernels, "us": _median_us(prog)})
+        trip_fixed, per_trip = _fit([r["trips"] for r in rows], [r["us"] for r in rows])
+        loops[k] = {"rows": rows, "fixed_us": trip_fixed, "per_trip_us": per_trip,
+                    "per_trip_beyond_kernels_us": per_trip - rows[1]["kernels"]["per_trip"][0]
+                    * per_kernel}
+    return {"chain": {"rows": chain, "fixed_us": fixed, "per_kernel_us": per_kernel},
+            "while": loops}
+
+
+def host_pieces(ctrl: controller.Controller, x: np.ndarray) -> dict:
+    def stage():
+        ctrl._input = controller._stage(ctrl._input, x)
+        return ctrl._input
+    small = jnp.arange(14, dtype=jnp.float32)
+    return {"stage_us": _median_us(stage),
+            "readback_us": _median_us(lambda: np.array(small, copy=True))}
+
+
+def main(argv: list[str]) -> dict:
+    loop, ticks, path = lockstep.from_argv(argv, 100)
+    out = {"synthetic": synthetic()}
+    ctrl = loop.controller()
+    out["host"] = host_pieces(ctrl, np.asarray(loop.x_init))
+    counts = kernel_counts(ctrl._tick.lower(ctrl._carry, ctrl._out, ctrl._data,
+                                            ctrl._input).compile().as_text())
+    if len(counts["per_trip"]) != 1:
+        raise RuntimeError(f"expected the IPM's one while loop in the tick, got {counts}")
+
+    def on_tick(tick, record):
+        result, phases = lockstep.timed(ctrl, partial(ctrl.dispatch, tick.x0_64))
+        record["tick_us"], record["tick_iterations"] = 1e6 * phases[3], int(result.qp_iterations)
+    records = loop.run(ticks, warmup=10, on_tick=on_tick)
+    times = [r["tick_us"] for r in records]
+    iters = [r["tick_iterations"] for r in records]
+    fixed, per_iter = _fit(iters, times)
+    syn, host = out["synthetic"], out["host"]
+    per_kernel = syn["chain"]["per_kernel_us"]
+    trip = syn["while"][max(BODIES)]["per_trip_beyond_kernels_us"]
+    mean_iters = float(np.mean(iters))
+    predicted_fixed = (host["stage_us"] + syn["chain"]["fixed_us"] + host["readback_us"]
+                       + counts["outside_loops"] * per_kernel)
+    predicted_per_iter = trip + counts["per_trip"][0] * per_kernel
+    out["tick"] = {
+        "kernels": counts, "ticks": len(times), "median_us": float(np.median(times)),
+        "iterations_mean": mean_iters, "iterations_median": float(np.median(iters)),
+        "fit_fixed_us": fixed, "fit_per_iteration_us": per_iter,
+        "predicted_fixed_us": predicted_fixed, "predicted_per_iteration_us": predicted_per_iter,
+        "predicted_at_mean_iterations_us": predicted_fixed + mean_iters * predicted_per_iter,
+        "measured_mean_us": float(np.mean(times)),
+    }
+    out["machine"] = common.machine_info()
+    print(json.dumps({k: out[k] for k in ("host", "tick")}, indent=1))
+    print("chain: fixed", round(syn["chain"]["fixed_us"], 1), "us, per kernel",
+          round(per_kernel, 2), "us;", {k: (c["kernels"], round(c["us"]))
+                                       for k, c in syn["chain"]["rows"].items()})
+    for k, w in syn["while"].items():
+        print(f"while, body {k}: per trip {w['per_trip_us']:.1f} us, beyond its kernels "
+              f"{w['per_trip_beyond_kernels_us']:.1f} us;",
+              [(r["trips"], round(r["us"])) for r in w["rows"]])
+    if path:
+        with open(path, "w") as f:
+            json.dump(out, f, indent=1)
+    return out
+
+
+if __name__ == "__main__":
+    main(sys.argv)
