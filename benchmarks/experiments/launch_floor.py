@@ -57,7 +57,9 @@ def _computations(hlo: str) -> tuple[dict[str, list[str]], str]:
 
 
 def _kernels(lines: list[str]) -> int:
-    ops = (re.search(r"= \S+ ([\w\-]+)\(", line) for line in lines)
+    # the result's type is one shape or a tuple of shapes (a multi-output fusion or kernel)
+    ops = (re.search(r"= (?:\([^()]*\)|\S+) ([\w\-]+)\(", re.sub(r"/\*.*?\*/", "", line))
+           for line in lines)
     return sum(1 for op in ops if op and op.group(1) not in _NOT_KERNELS)
 
 
