@@ -140,11 +140,18 @@ def synthetic() -> dict:
 
 
 def host_pieces(ctrl: controller.Controller, x: np.ndarray) -> dict:
-    def stage():
-        ctrl._input = controller._stage(ctrl._input, x)
+    """Host times (each call waited for) of staging the numpy state into the kept input buffer
+    (``controller._stage``, as ``Controller.dispatch`` does), split into its transfer
+    (``jax.device_put`` alone) and its program (staging a state already on the device), and of
+    reading a 14-float device array back."""
+    def stage(state):
+        ctrl._input = controller._stage(ctrl._input, state)
         return ctrl._input
+    on_device = jax.device_put(x)
     small = jnp.arange(14, dtype=jnp.float32)
-    return {"stage_us": _median_us(stage),
+    return {"stage_us": _median_us(stage, x),
+            "device_put_us": _median_us(jax.device_put, x),
+            "stage_from_device_us": _median_us(stage, on_device),
             "readback_us": _median_us(lambda: np.array(small, copy=True))}
 
 
