@@ -6,18 +6,19 @@ it predicts against the measured one (untraced, host clock, medians):
   the tick's kernels are), on a donated buffer as the controller's are: the call's fixed cost and
   the cost per kernel (K counted in the optimised HLO);
 - ``while``: a ``lax.while_loop`` whose trip count is a device value (so, as the IPM's, the host
-  learns when to stop only after each trip), its body K such kernels: the cost per trip beyond
-  its kernels;
-- ``host``: staging a numpy state into the kept input buffer (``controller._stage``) and reading
-  a 14-float device array back;
+  learns when to stop only after each trip), its body 1 or 64 such kernels: the cost of a trip
+  against its kernels (interpolated between the two bodies), and of entering the loop;
+- ``host``: staging a numpy state into the kept input buffer (``controller._stage``, split into
+  the transfer and the program) and reading a 14-float device array back;
 - ``tick``: the controller tick of the latency benchmark (HyQ, N = 50, float32), its kernels
   counted in its optimised HLO (outside the IPM's while loop, and per trip), timed over TICKS
   ticks in the closed loop and fitted against its IPM iterations.
 
-The prediction is staging + the call's fixed cost + the tick's kernels outside the loop + per
-IPM iteration (a trip + the body's kernels) + the read-back; where it meets the measured tick,
-the tick costs what its kernel count costs, and the arithmetic is not what is left to cut:
-python -m benchmarks.experiments.launch_floor RICCATI [TICKS] [JSON]."""
+``prediction``: the tick's structure without its arithmetic: staging + a call of the tick's
+kernels outside the loop + entering the loop + per IPM iteration a trip of the body's kernels
++ the read-back.  What the measured tick takes beyond it is the work of its kernels:
+python -m benchmarks.experiments.launch_floor RICCATI [TICKS] [JSON]; with ``--from JSON``
+it prints the prediction of a saved run."""
 import json
 import re
 import sys
@@ -132,9 +133,7 @@ def synthetic() -> dict:
                              jnp.int32(trips))
             rows.append({"trips": trips, "kernels": prog.kernels, "us": _median_us(prog)})
         trip_fixed, per_trip = _fit([r["trips"] for r in rows], [r["us"] for r in rows])
-        loops[k] = {"rows": rows, "fixed_us": trip_fixed, "per_trip_us": per_trip,
-                    "per_trip_beyond_kernels_us": per_trip - rows[1]["kernels"]["per_trip"][0]
-                    * per_kernel}
+        loops[k] = {"rows": rows, "fixed_us": trip_fixed, "per_trip_us": per_trip}
     return {"chain": {"rows": chain, "fixed_us": fixed, "per_kernel_us": per_kernel},
             "while": loops}
 
@@ -155,6 +154,33 @@ def host_pieces(ctrl: controller.Controller, x: np.ndarray) -> dict:
             "readback_us": _median_us(lambda: np.array(small, copy=True))}
 
 
+def prediction(out: dict) -> dict:
+    """The tick's structure without its arithmetic (module docstring), from a run's figures:
+    a call of K kernels from the chain's fit, a trip of K kernels on the line through the two
+    loops' trips, entering a loop from the 64-kernel loop at 0 trips less a call of its kernels
+    outside the loop; at the tick's mean iterations, against its measured mean."""
+    chain, host, tick = out["synthetic"]["chain"], out["host"], out["tick"]
+    loops = {int(k): w for k, w in out["synthetic"]["while"].items()}  # str keys from JSON
+
+    def call(k):
+        return chain["fixed_us"] + chain["per_kernel_us"] * k
+    (k1, t1), (k2, t2) = ((w["rows"][1]["kernels"]["per_trip"][0], w["per_trip_us"])
+                          for w in (loops[k] for k in BODIES))
+    per_trip_kernel = (t2 - t1) / (k2 - k1)
+    big = loops[BODIES[-1]]
+    entry = big["rows"][0]["us"] - call(big["rows"][0]["kernels"]["outside_loops"])
+    fixed = (host["stage_us"] + call(tick["kernels"]["outside_loops"]) + entry
+             + host["readback_us"])
+    per_iteration = t1 + per_trip_kernel * (tick["kernels"]["per_trip"][0] - k1)
+    at_mean = fixed + tick["iterations_mean"] * per_iteration
+    measured = tick.get("mean_us", tick.get("measured_mean_us"))
+    return {"fixed_us": fixed, "loop_entry_us": entry, "per_iteration_us": per_iteration,
+            "per_trip_kernel_us": per_trip_kernel, "at_mean_iterations_us": at_mean,
+            "measured_mean_us": measured,
+            "work_fixed_us": tick["fit_fixed_us"] - fixed,
+            "work_per_iteration_us": tick["fit_per_iteration_us"] - per_iteration}
+
+
 def main(argv: list[str]) -> dict:
     loop, ticks, path = lockstep.from_argv(argv, 100)
     out = {"synthetic": synthetic()}
@@ -172,29 +198,21 @@ def main(argv: list[str]) -> dict:
     times = [r["tick_us"] for r in records]
     iters = [r["tick_iterations"] for r in records]
     fixed, per_iter = _fit(iters, times)
-    syn, host = out["synthetic"], out["host"]
-    per_kernel = syn["chain"]["per_kernel_us"]
-    trip = syn["while"][max(BODIES)]["per_trip_beyond_kernels_us"]
-    mean_iters = float(np.mean(iters))
-    predicted_fixed = (host["stage_us"] + syn["chain"]["fixed_us"] + host["readback_us"]
-                       + counts["outside_loops"] * per_kernel)
-    predicted_per_iter = trip + counts["per_trip"][0] * per_kernel
     out["tick"] = {
         "kernels": counts, "ticks": len(times), "median_us": float(np.median(times)),
-        "iterations_mean": mean_iters, "iterations_median": float(np.median(iters)),
+        "mean_us": float(np.mean(times)), "iterations_mean": float(np.mean(iters)),
+        "iterations_median": float(np.median(iters)),
         "fit_fixed_us": fixed, "fit_per_iteration_us": per_iter,
-        "predicted_fixed_us": predicted_fixed, "predicted_per_iteration_us": predicted_per_iter,
-        "predicted_at_mean_iterations_us": predicted_fixed + mean_iters * predicted_per_iter,
-        "measured_mean_us": float(np.mean(times)),
     }
+    out["prediction"] = prediction(out)
     out["machine"] = common.machine_info()
-    print(json.dumps({k: out[k] for k in ("host", "tick")}, indent=1))
+    print(json.dumps({k: out[k] for k in ("host", "tick", "prediction")}, indent=1))
+    syn = out["synthetic"]
     print("chain: fixed", round(syn["chain"]["fixed_us"], 1), "us, per kernel",
-          round(per_kernel, 2), "us;", {k: (c["kernels"], round(c["us"]))
-                                       for k, c in syn["chain"]["rows"].items()})
+          round(syn["chain"]["per_kernel_us"], 2), "us;",
+          {k: (c["kernels"], round(c["us"])) for k, c in syn["chain"]["rows"].items()})
     for k, w in syn["while"].items():
-        print(f"while, body {k}: per trip {w['per_trip_us']:.1f} us, beyond its kernels "
-              f"{w['per_trip_beyond_kernels_us']:.1f} us;",
+        print(f"while, body {k}: per trip {w['per_trip_us']:.1f} us;",
               [(r["trips"], round(r["us"])) for r in w["rows"]])
     if path:
         with open(path, "w") as f:
@@ -203,4 +221,8 @@ def main(argv: list[str]) -> dict:
 
 
 if __name__ == "__main__":
-    main(sys.argv)
+    if len(sys.argv) == 3 and sys.argv[1] == "--from":
+        with open(sys.argv[2]) as f:
+            print(json.dumps(prediction(json.load(f)), indent=1))
+    else:
+        main(sys.argv)
