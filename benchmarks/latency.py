@@ -62,8 +62,9 @@ def run_one(N: int, dtype: str, config: LatencyConfig, progress: bool = True) ->
 
     def on_tick(tick: common.Tick, record: dict) -> None:
         if ctrl is not None:
+            x_host = np.asarray(tick.x0_64)  # a robot's state estimate is on the host
             t0 = time.perf_counter()
-            ctrl.dispatch(tick.x0_64)
+            ctrl.dispatch(x_host)
             ctrl.ready()
             t1 = time.perf_counter()
             out = ctrl.result()

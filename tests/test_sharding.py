@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from nmpc_jax.sweep import config as config_lib
-from nmpc_jax.sweep import runner
+from nmpc_jax.sweep import compare, runner
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 PUSH_64 = ROOT / "configs" / "push_64.toml"
@@ -64,6 +64,17 @@ def test_sharded_rows_equal_single_device_rows(runs):
             np.testing.assert_array_equal(one[k], four[k], err_msg=k)
         else:
             np.testing.assert_allclose(four[k], one[k], rtol=1e-9, atol=1e-12, err_msg=k)
+
+
+@pytest.mark.slow
+def test_compare_reports_the_sharded_run_identical(runs):
+    cfg, base, _, _ = runs
+    result = compare.compare(base / "single", base / "sharded")
+    assert result["trials_compared"] == result["identical_trials"] == cfg.chunk_size
+    assert result["survived_disagreements"] == 0
+    assert result["timing"]["base"]["devices"] == 1
+    assert result["timing"]["other"]["devices"] == DEVICES
+    assert result["device_ratio"] == DEVICES
 
 
 _NO_GATHER_SCRIPT = """

@@ -21,7 +21,7 @@ from nmpc_jax.model import matrix_to_euler, quaternion_to_matrix
 from nmpc_jax.sim import SimLog, make_trial, summarize as sim_summarize
 from nmpc_jax.sim.metrics import FALL_ANGLE, FALL_HEIGHT
 from nmpc_jax.sweep import config as config_lib
-from nmpc_jax.sweep import outcomes, report, runner
+from nmpc_jax.sweep import cli, compare, outcomes, report, runner
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 PUSH_64 = ROOT / "configs" / "push_64.toml"
@@ -350,6 +350,78 @@ def test_interrupted_sweep_resumes_without_lost_or_duplicated_rows(sweep_dirs):
 def test_same_seed_gives_identical_rows(sweep_dirs):
     cfg, a, b, _, _, _ = sweep_dirs
     assert _lines(b / "rows.csv") == _lines(a / "rows.csv")[:cfg.chunk_size + 1]
+
+
+def _edited_copy(src, dst, trial, column, value):
+    """A copy of the run in ``src`` with one field of one trial's row replaced (the manifest's
+    byte count follows, as the runner's would)."""
+    shutil.copytree(src, dst)
+    lines = _lines(dst / "rows.csv")
+    col = lines[0].split(",").index(column)
+    fields = lines[trial + 1].split(",")
+    fields[col] = value
+    lines[trial + 1] = ",".join(fields)
+    (dst / "rows.csv").write_text("\n".join(lines) + "\n")
+    manifest = json.loads((dst / "manifest.json").read_text())
+    manifest["rows_bytes"] = (dst / "rows.csv").stat().st_size
+    (dst / "manifest.json").write_text(json.dumps(manifest))
+    return dst
+
+
+def test_compare_finds_identical_runs_and_their_common_trials(sweep_dirs):
+    cfg, a, b, _, _, _ = sweep_dirs
+    result = compare.compare(a, b)
+    assert result["trials_compared"] == cfg.chunk_size  # b ran one chunk
+    assert result["identical_trials"] == cfg.chunk_size and result["differing_trials"] == []
+    assert result["complete"] == {"base": True, "other": False}
+    assert result["survived_disagreements"] == 0
+    assert all(c["differing"] == 0 for c in result["columns"].values())
+    t = result["timing"]
+    assert t["base"]["trials"] == 64 and t["other"]["trials"] == cfg.chunk_size
+    assert result["device_ratio"] == 1.0
+    rate = lambda r: r["trials"] / r["run_s"]  # noqa: E731
+    assert result["speedup"] == pytest.approx(rate(t["other"]) / rate(t["base"]))
+
+
+def test_compare_reports_each_differing_trial_and_column(sweep_dirs, tmp_path):
+    _, a, _, _, _, _ = sweep_dirs
+    table = runner.read_rows(a)
+    fell = _edited_copy(a, tmp_path / "fell", 5, "survived",
+                        "0" if table["survived"][5] > 0.5 else "1")
+    result = compare.compare(a, fell)
+    assert result["identical_trials"] == 63 and result["differing_trials"] == [5]
+    assert result["survived_disagreements"] == 1
+    assert result["columns"]["survived"]["differing"] == 1
+    moved = _edited_copy(a, tmp_path / "moved", 40, "distance_x_m",
+                         repr(float(table["distance_x_m"][40]) + 0.25))
+    result = compare.compare(a, moved)
+    assert result["differing_trials"] == [40] and result["survived_disagreements"] == 0
+    assert result["columns"]["distance_x_m"]["max_abs_difference"] == pytest.approx(0.25)
+    assert sum(c["differing"] for c in result["columns"].values()) == 1
+
+
+def test_compare_refuses_runs_of_other_configs(sweep_dirs, tmp_path):
+    _, a, _, _, _, _ = sweep_dirs
+    other = tmp_path / "other"
+    shutil.copytree(a, other)
+    manifest = json.loads((other / "manifest.json").read_text())
+    manifest["config_hash"] = "0" * 64
+    (other / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="different sweep configs"):
+        compare.compare(a, other)
+    with pytest.raises(ValueError, match="no manifest"):
+        compare.compare(a, tmp_path)
+
+
+def test_compare_cli_writes_its_report(sweep_dirs, tmp_path):
+    _, a, b, _, _, _ = sweep_dirs
+    out = tmp_path / "b"
+    shutil.copytree(b, out)
+    result = cli.main([str(PUSH_64), "--out", str(out), "--compare", str(a)])
+    assert json.loads((out / "compare.json").read_text()) == result
+    assert result["identical_trials"] == result["trials_compared"] > 0
+    with pytest.raises(SystemExit, match="another config"):
+        cli.main([str(PUSH_64), "--seed", "8", "--out", str(out), "--compare", str(a)])
 
 
 def test_partial_chunk_is_discarded_on_resume(sweep_dirs):

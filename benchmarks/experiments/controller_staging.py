@@ -1,11 +1,13 @@
-"""Four ways to get the measured state into a controller tick, in lockstep in the latency loop
+"""Five ways to get the measured state into a controller tick, in lockstep in the latency loop
 (untraced; every variant with ``Controller``'s own output): ``Controller.dispatch`` ("kept":
 the numpy state copied into the kept input buffer by a one-copy program); ``jax.device_put``
 first, then that program ("device_put"); the state put into pinned host memory, and the program
 reading it there ("pinned_input"; GPUs only); and the tick run on the fresh ``device_put``
 buffer itself, without the copy ("unstaged": its graphs then see a new input address each
-tick): python -m benchmarks.experiments.controller_staging RICCATI [TICKS] [JSON]
-[SPECULATIVE]."""
+tick); and the numpy state passed to the tick itself, so that the transfer is the tick call's
+own ("direct": one call a tick instead of two, a new input address each tick).  The state comes
+as numpy, as a robot's (``lockstep``):
+python -m benchmarks.experiments.controller_staging RICCATI [TICKS] [JSON] [SPECULATIVE]."""
 import sys
 from functools import partial
 
@@ -43,6 +45,10 @@ def unstaged(c, x):
     return jax.device_put(x, on_device)
 
 
+def direct(c, x):
+    return x
+
+
 def step(stage, c, x):
     def dispatch():
         state = stage(c, x)
@@ -53,7 +59,7 @@ def step(stage, c, x):
 
 
 variants = {"kept": stage_kept, "device_put": stage_device_put, "pinned_input": stage_pinned,
-            "unstaged": unstaged}
+            "unstaged": unstaged, "direct": direct}
 if controller.host_output_memory(dev) is None:  # no pinned host memory here (CPUs)
     print("pinned_input variant left out: this device offers no pinned_host memory")
     del variants["pinned_input"]

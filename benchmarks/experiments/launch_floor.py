@@ -192,7 +192,8 @@ def main(argv: list[str]) -> dict:
         raise RuntimeError(f"expected the IPM's one while loop in the tick, got {counts}")
 
     def on_tick(tick, record):
-        result, phases = lockstep.timed(ctrl, partial(ctrl.dispatch, tick.x0_64))
+        x_host = np.asarray(tick.x0_64)  # on the host, as a robot's state estimate
+        result, phases = lockstep.timed(ctrl, partial(ctrl.dispatch, x_host))
         record["tick_us"], record["tick_iterations"] = 1e6 * phases[3], int(result.qp_iterations)
     records = loop.run(ticks, warmup=10, on_tick=on_tick)
     times = [r["tick_us"] for r in records]

@@ -1,5 +1,6 @@
 """Controllers timed in lockstep in the latency loop (untraced), for the controller experiments:
-each tick, every variant runs the tick's state; its dispatch, wait, read-back and total host
+each tick, every variant runs the tick's state (a numpy array, as a robot's state estimate on the
+host, so that its transfer to the device is in the tick); its dispatch, wait, read-back and total host
 times are recorded, and its output is checked against the loop's own tick (status, QP
 iterations) and against the first variant's force."""
 import json
@@ -45,7 +46,7 @@ def run(loop: common.ClosedLoop, variants: dict, ticks: int, path: str | None = 
 
     def on_tick(tick, record):
         for name, step in variants.items():
-            result, times = step(tick.x0_64)
+            result, times = step(np.asarray(tick.x0_64))  # on the host, as a robot's
             for k, v in zip(PHASES, times):
                 record[f"{name}_{k}"] = 1e6 * v
             record[f"{name}_ok"] = (int(result.status) == record["status"]

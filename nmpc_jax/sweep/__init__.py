@@ -2,11 +2,11 @@
 
 ``config`` (distributions over the trial factors, TOML), ``outcomes`` (per-trial scalars and the
 tuning objective, traced), ``runner`` (chunked, sharded, resumable execution; CSV + JSON),
-``report`` (Wilson intervals, breakdowns, plots), ``cli`` (``nmpc-sweep`` /
-``python -m nmpc_jax.sweep``).
+``report`` (Wilson intervals, breakdowns, plots), ``compare`` (two runs of one sweep trial by
+trial, with their scaling), ``cli`` (``nmpc-sweep`` / ``python -m nmpc_jax.sweep``).
 """
 
-from nmpc_jax.sweep import config, outcomes, report, runner
+from nmpc_jax.sweep import compare, config, outcomes, report, runner
 from nmpc_jax.sweep.config import SweepConfig, config_hash, from_dict, load, sample
 from nmpc_jax.sweep.outcomes import OUTCOMES, Objective, objective_value, trial_outcomes
 from nmpc_jax.sweep.report import wilson_interval
@@ -16,6 +16,7 @@ __all__ = [
     "OUTCOMES",
     "Objective",
     "SweepConfig",
+    "compare",
     "config",
     "config_hash",
     "from_dict",

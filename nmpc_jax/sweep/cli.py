@@ -8,6 +8,7 @@ breakdown.png to DIR (see ``nmpc_jax.sweep.runner``).  Flags override the config
     nmpc-sweep configs/push_1000.toml --out outputs/sweep_push_1000 --chunk-size 512
     nmpc-sweep configs/push_64.toml --out DIR --weights outputs/tune/tuned_weights.json
     nmpc-sweep configs/push_64.toml --out DIR --summarize      # merge parts, no new trials
+    nmpc-sweep configs/push_10k.toml --out DIR_8GPU --compare DIR_1GPU   # trial by trial
 
 Several hosts: start the same command on every host with --distributed (calls
 ``jax.distributed.initialize()``; coordinator, process count and id from the cluster
@@ -38,6 +39,10 @@ def parse_args(argv=None):
     p.add_argument("--weights", help="NMPC weights file (nmpc-tune output); overrides [sim]")
     p.add_argument("--max-chunks", type=int, help="stop after this many chunks (resumable)")
     p.add_argument("--summarize", action="store_true", help="only (re)write the summary")
+    p.add_argument("--compare", type=pathlib.Path, metavar="BASE_DIR",
+                   help="no new trials: compare the run in --out with the run of the same "
+                   "config in BASE_DIR trial by trial, with the speed-up and scaling "
+                   "efficiency; writes --out/compare.json")
     p.add_argument("--distributed", action="store_true",
                    help="jax.distributed.initialize(); one part of the chunks per process")
     p.add_argument("--coordinator", help="with --distributed: coordinator host:port (default: "
@@ -74,6 +79,8 @@ def main(argv=None) -> dict:
 
     try:
         cfg = load_config(args)
+        if args.compare is not None:
+            return _compare(cfg, args.config, args.compare, args.out)
         if args.summarize:
             summary = runner.summarize(args.out, cfg)
         else:
@@ -87,6 +94,20 @@ def main(argv=None) -> dict:
                                      "timing")}
     print(json.dumps(brief, indent=2))
     return summary
+
+
+def _compare(cfg, config_path: pathlib.Path, base_dir: pathlib.Path,
+             out_dir: pathlib.Path) -> dict:
+    from nmpc_jax.sweep import compare
+    from nmpc_jax.sweep.config import config_hash
+
+    result = compare.compare(base_dir, out_dir)
+    if result["config_hash"] != config_hash(cfg):
+        raise ValueError(f"{out_dir} and {base_dir} are runs of another config than "
+                         f"{config_path} (with these flags).")
+    (out_dir / "compare.json").write_text(json.dumps(result, indent=1))
+    compare.print_report(result)
+    return result
 
 
 if __name__ == "__main__":
