@@ -70,7 +70,9 @@ def test_sharded_rows_equal_single_device_rows(runs):
 def test_compare_reports_the_sharded_run_identical(runs):
     cfg, base, _, _ = runs
     result = compare.compare(base / "single", base / "sharded")
-    assert result["trials_compared"] == result["identical_trials"] == cfg.chunk_size
+    compare.print_report(result)
+    # equal to the tolerance of the test above (not bit for bit: 4 devices run another program)
+    assert result["trials_compared"] == result["close_trials"] == cfg.chunk_size
     assert result["survived_disagreements"] == 0
     assert result["timing"]["base"]["devices"] == 1
     assert result["timing"]["other"]["devices"] == DEVICES

@@ -389,14 +389,21 @@ def test_compare_reports_each_differing_trial_and_column(sweep_dirs, tmp_path):
     fell = _edited_copy(a, tmp_path / "fell", 5, "survived",
                         "0" if table["survived"][5] > 0.5 else "1")
     result = compare.compare(a, fell)
-    assert result["identical_trials"] == 63 and result["differing_trials"] == [5]
-    assert result["survived_disagreements"] == 1
+    assert result["identical_trials"] == result["close_trials"] == 63
+    assert result["differing_trials"] == [5] and result["survived_disagreements"] == 1
     assert result["columns"]["survived"]["differing"] == 1
     moved = _edited_copy(a, tmp_path / "moved", 40, "distance_x_m",
                          repr(float(table["distance_x_m"][40]) + 0.25))
     result = compare.compare(a, moved)
     assert result["differing_trials"] == [40] and result["survived_disagreements"] == 0
+    assert result["close_trials"] == 63
     assert result["columns"]["distance_x_m"]["max_abs_difference"] == pytest.approx(0.25)
+    # a difference inside the tolerance is counted close, not identical
+    x = float(table["distance_x_m"][7])
+    nudged = _edited_copy(a, tmp_path / "nudged", 7, "distance_x_m", repr(x + 1e-3 * abs(x)))
+    result = compare.compare(a, nudged, rtol=1e-2)
+    assert result["identical_trials"] == 63 and result["close_trials"] == 64
+    assert compare.compare(a, nudged)["close_trials"] == 63
     assert sum(c["differing"] for c in result["columns"].values()) == 1
 
 

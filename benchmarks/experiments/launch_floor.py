@@ -5,6 +5,8 @@ it predicts against the measured one (untraced, host clock, medians):
   updated by its own sum, so each step is a reduction XLA cannot fuse with the next, as most of
   the tick's kernels are), on a donated buffer as the controller's are: the call's fixed cost and
   the cost per kernel (K counted in the optimised HLO);
+- ``alternating``: two such programs of 128 kernels called in turn (as a tick's graphs follow
+  one another, so that none is launched twice in a row), against each called again and again;
 - ``while``: a ``lax.while_loop`` whose trip count is a device value (so, as the IPM's, the host
   learns when to stop only after each trip), its body 1 or 64 such kernels: the cost of a trip
   against its kernels (interpolated between the two bodies), and of entering the loop;
@@ -36,6 +38,7 @@ from nmpc_jax import controller  # noqa: E402
 
 REPEATS = int(__import__("os").environ.get("LAUNCH_FLOOR_REPEATS", 300))
 CHAIN = (1, 16, 64, 128, 256)
+ALTERNATING = 128
 TRIPS = (1, 2, 4, 8)
 BODIES = (1, 64)
 # HLO instructions that are no kernel of their own
@@ -86,9 +89,9 @@ def _median_us(fn, *args) -> float:
     return 1e6 * float(np.median(out))
 
 
-def _chain(x, k: int):
+def _chain(x, k: int, a: float = 0.999):
     for _ in range(k):
-        x = x * 0.999 + 1e-6 * jnp.sum(x)
+        x = x * a + 1e-6 * jnp.sum(x)
     return x
 
 
@@ -125,6 +128,19 @@ def synthetic() -> dict:
         chain[k] = {"kernels": prog.kernels["outside_loops"], "us": _median_us(prog)}
     fixed, per_kernel = _fit([c["kernels"] for c in chain.values()],
                              [c["us"] for c in chain.values()])
+    # Two programs of ALTERNATING kernels called in turn, as a tick's graphs follow each other
+    # (a graph is then never launched twice in a row), against each called again and again.
+    pair = [_Donating(jax.jit(partial(_chain, k=ALTERNATING, a=a), donate_argnums=0), x + 0)
+            for a in (0.999, 0.998)]
+    times = [[], []]
+    for _ in range(REPEATS):
+        for prog, out in zip(pair, times):
+            t0 = time.perf_counter()
+            jax.block_until_ready(prog())
+            out.append(time.perf_counter() - t0)
+    alternating = {"kernels": pair[0].kernels["outside_loops"],
+                   "us": [1e6 * float(np.median(t)) for t in times],
+                   "repeated_us": [_median_us(prog) for prog in pair]}
     loops = {}
     for k in BODIES:
         rows = []
@@ -135,7 +151,7 @@ def synthetic() -> dict:
         trip_fixed, per_trip = _fit([r["trips"] for r in rows], [r["us"] for r in rows])
         loops[k] = {"rows": rows, "fixed_us": trip_fixed, "per_trip_us": per_trip}
     return {"chain": {"rows": chain, "fixed_us": fixed, "per_kernel_us": per_kernel},
-            "while": loops}
+            "alternating": alternating, "while": loops}
 
 
 def host_pieces(ctrl: controller.Controller, x: np.ndarray) -> dict:
@@ -212,6 +228,9 @@ def main(argv: list[str]) -> dict:
     print("chain: fixed", round(syn["chain"]["fixed_us"], 1), "us, per kernel",
           round(syn["chain"]["per_kernel_us"], 2), "us;",
           {k: (c["kernels"], round(c["us"])) for k, c in syn["chain"]["rows"].items()})
+    alt = syn["alternating"]
+    print(f"two {alt['kernels']}-kernel programs in turn:", [round(v) for v in alt["us"]],
+          "us; each again and again:", [round(v) for v in alt["repeated_us"]], "us")
     for k, w in syn["while"].items():
         print(f"while, body {k}: per trip {w['per_trip_us']:.1f} us;",
               [(r["trips"], round(r["us"])) for r in w["rows"]])

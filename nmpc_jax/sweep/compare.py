@@ -5,7 +5,10 @@ sharded over several devices (or hosts) against the same sweep on one device.
 
 - ``trials_compared``: the trials both runs finished (``complete`` says whether each run has all
   of them); ``identical_trials``: those whose every column (inputs and outcomes, as written to
-  rows.csv, full precision) is equal in both; ``differing_trials``: the first 20 others;
+  rows.csv, full precision) is equal in both; ``close_trials``: those whose every numeric column
+  agrees to ``rtol`` / ``atol`` (and every categorical one is equal: a different program, e.g. a
+  batch split over more devices, may sum in another order); ``differing_trials``: the first 20
+  trials that are not identical;
 - ``columns``: per column, the number of trials that differ and the largest absolute difference;
   ``survived_disagreements``: trials that survived in one run and fell in the other;
 - ``timing``: per run the devices, processes, compile and run seconds (sums over its chunks)
@@ -51,8 +54,10 @@ def _equal(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return (a == b) | (np.isnan(a) & np.isnan(b))
 
 
-def compare(base_dir, other_dir) -> dict:
+def compare(base_dir, other_dir, *, rtol: float = 1e-9, atol: float = 1e-12) -> dict:
     """Trial-by-trial comparison and scaling of two runs of one sweep (module docstring)."""
+    if not (rtol >= 0 and atol >= 0):
+        raise ValueError(f"rtol and atol must be >= 0, got {rtol}, {atol}.")
     base_dir, other_dir = pathlib.Path(base_dir), pathlib.Path(other_dir)
     manifests = {name: _manifests(d) for name, d in (("base", base_dir), ("other", other_dir))}
     digests = {name: {m["config_hash"] for m in ms} for name, ms in manifests.items()}
@@ -72,12 +77,16 @@ def compare(base_dir, other_dir) -> dict:
     a = {k: v[rows["base"]] for k, v in tables["base"].items()}
     b = {k: v[rows["other"]] for k, v in tables["other"].items()}
     same = np.ones(common.size, bool)
+    close = np.ones(common.size, bool)
     columns = {}
     for k in a:
         eq = _equal(a[k], b[k])
         same &= eq
         entry = {"differing": int(np.sum(~eq))}
-        if a[k].dtype != object:
+        if a[k].dtype == object:
+            close &= eq
+        else:
+            close &= eq | (np.abs(a[k] - b[k]) <= atol + rtol * np.abs(a[k]))
             diff = np.abs(a[k] - b[k])
             diff = diff[np.isfinite(diff)]
             entry["max_abs_difference"] = float(diff.max()) if diff.size else 0.0
@@ -93,6 +102,7 @@ def compare(base_dir, other_dir) -> dict:
         "complete": {name: bool(ids[name].size == trials) for name in tables},
         "trials_compared": int(common.size),
         "identical_trials": int(np.sum(same)),
+        "close_trials": int(np.sum(close)), "rtol": rtol, "atol": atol,
         "differing_trials": [int(t) for t in common[~same][:MAX_LISTED]],
         "survived_disagreements": int(np.sum(survived)),
         "columns": columns,
@@ -105,7 +115,8 @@ def compare(base_dir, other_dir) -> dict:
 def print_report(result: dict) -> None:
     t = result["timing"]
     print(f"{result['trials_compared']} trials compared: {result['identical_trials']} identical "
-          f"in every column, {result['survived_disagreements']} with another survival outcome")
+          f"in every column, {result['close_trials']} equal to rtol {result['rtol']:g} / atol "
+          f"{result['atol']:g}, {result['survived_disagreements']} with another survival outcome")
     for k, c in result["columns"].items():
         if c["differing"]:
             print(f"  {k}: {c['differing']} trials differ, largest difference "
