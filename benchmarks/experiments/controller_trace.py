@@ -14,6 +14,7 @@ import sys
 import tempfile
 
 import jax
+import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 from benchmarks import common  # noqa: E402
@@ -29,7 +30,7 @@ ctrl = loop.controller()
 
 
 def on_tick(tick, record):
-    record["out"] = ctrl.step(tick.x0_64)
+    record["out"] = ctrl.step(np.asarray(tick.x0_64))  # on the host, as a robot's state
 
 
 loop.run(5, warmup=10, on_tick=on_tick)
