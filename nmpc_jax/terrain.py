@@ -236,8 +236,8 @@ def _corners(field: Array, i0: Array, j0: Array):
     return field[i0, j0], field[i0 + 1, j0], field[i0, j0 + 1], field[i0 + 1, j0 + 1]
 
 
-def _bilinear(field: Array, hm: Heightmap, xy: Array) -> Array:
-    i0, j0, tu, tv, _, _ = _interpolation(hm, xy)
+def _bilinear(field: Array, hm: Heightmap, xy: Array, interpolation=None) -> Array:
+    i0, j0, tu, tv, _, _ = _interpolation(hm, xy) if interpolation is None else interpolation
     f00, f10, f01, f11 = _corners(field, i0, j0)
     return (1 - tu) * (1 - tv) * f00 + tu * (1 - tv) * f10 + (1 - tu) * tv * f01 + tu * tv * f11
 
@@ -254,11 +254,16 @@ def gradient(hm: Heightmap, xy: Array) -> Array:
     On a cell boundary the one-sided derivative of the cell with the larger index is returned.
     """
     _check_points(xy)
-    i0, j0, tu, tv, inside_u, inside_v = _interpolation(hm, jnp.asarray(xy))
+    return jnp.stack(_gradient_components(hm, jnp.asarray(xy)), axis=-1)
+
+
+def _gradient_components(hm: Heightmap, xy: Array, interpolation=None) -> tuple[Array, Array]:
+    i0, j0, tu, tv, inside_u, inside_v = (_interpolation(hm, xy) if interpolation is None
+                                          else interpolation)
     f00, f10, f01, f11 = _corners(hm.heights, i0, j0)
     dhdx = ((1 - tv) * (f10 - f00) + tv * (f11 - f01)) / hm.resolution
     dhdy = ((1 - tu) * (f01 - f00) + tu * (f11 - f10)) / hm.resolution
-    return jnp.stack([jnp.where(inside_u, dhdx, 0.0), jnp.where(inside_v, dhdy, 0.0)], axis=-1)
+    return jnp.where(inside_u, dhdx, 0.0), jnp.where(inside_v, dhdy, 0.0)
 
 
 def normal(hm: Heightmap, xy: Array) -> Array:
@@ -275,6 +280,36 @@ def slope(hm: Heightmap, xy: Array) -> Array:
     """Inclination of the surface from the horizontal [rad].  xy (..., 2) -> (...)"""
     g = gradient(hm, xy)
     return jnp.arctan(jnp.linalg.norm(g, axis=-1))
+
+
+def slope_at_most(hm: Heightmap, xy: Array, max_slope: Array) -> Array:
+    """``slope(hm, xy) <= max_slope`` without an arctangent per point (``gradient_at_most``).
+    xy (..., 2), max_slope () [rad] -> (...) bool"""
+    _check_points(xy)
+    return gradient_at_most(*_gradient_components(hm, jnp.asarray(xy)), max_slope)
+
+
+def gradient_at_most(dhdx: Array, dhdy: Array, max_slope: Array) -> Array:
+    """Whether the surface with gradient (dhdx, dhdy) is inclined at most ``max_slope`` [rad]:
+    |grad h|^2 <= tan^2(max_slope), the set of ``arctan |grad h| <= max_slope`` up to rounding
+    at the limit itself; every gradient passes for max_slope >= pi / 2, none for max_slope < 0.
+    (...), (...), () -> (...) bool"""
+    max_slope = jnp.asarray(max_slope, jnp.result_type(dhdx, dhdy))
+    steep, negative = max_slope >= math.pi / 2, max_slope < 0
+    tangent = jnp.tan(jnp.where(steep | negative, 0.0, max_slope))
+    limit = jnp.where(steep, jnp.inf, jnp.where(negative, -1.0, tangent * tangent))
+    return dhdx * dhdx + dhdy * dhdy <= limit
+
+
+def edge_distance_and_gradient(hm: Heightmap, xy: Array) -> tuple[Array, tuple[Array, Array]]:
+    """``edge_distance(hm, xy)`` and the components of ``gradient(hm, xy)`` from one
+    interpolation (the foothold search's query of each candidate).
+    xy (..., 2) -> ((...), ((...), (...)))"""
+    _check_points(xy)
+    xy = jnp.asarray(xy)
+    interpolation = _interpolation(hm, xy)
+    return (_bilinear(hm.edge_distance, hm, xy, interpolation),
+            _gradient_components(hm, xy, interpolation))
 
 
 def edge_distance(hm: Heightmap, xy: Array) -> Array:
@@ -709,15 +744,17 @@ __all__ = [
     "TerrainOptions",
     "TerrainSample",
     "add_boxes",
-    "box_outline_distance",
     "box_footprint",
+    "box_outline_distance",
     "cell_centers",
     "edge_distance",
+    "edge_distance_and_gradient",
     "edge_distance_field",
     "edge_mask",
     "flat",
     "generate",
     "gradient",
+    "gradient_at_most",
     "height",
     "make_box",
     "make_heightmap",
@@ -730,6 +767,7 @@ __all__ = [
     "rough_heights",
     "scene_heightmap",
     "slope",
+    "slope_at_most",
     "v_chimney",
     "with_heights",
 ]

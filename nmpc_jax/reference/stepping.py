@@ -113,11 +113,12 @@ def _candidate_offsets(search_radius: int, dtype) -> Array:
     return jnp.stack([a.ravel(), b.ravel()], axis=-1)  # (C, 2) in cells
 
 
-def _is_safe(heightmap: Heightmap, xy: Array, params: FootholdParams, clearance=None) -> Array:
-    """Admissible footholds: edge distance >= margin and slope <= max_slope.  (..., 2) -> (...)"""
-    if clearance is None:
-        clearance = terrain.edge_distance(heightmap, xy)
-    return (clearance >= params.margin) & (terrain.slope(heightmap, xy) <= params.max_slope)
+def _is_safe(heightmap: Heightmap, xy: Array, params: FootholdParams) -> tuple[Array, Array]:
+    """Admissible footholds: edge distance >= margin and slope <= max_slope.
+    (..., 2) -> ((...) bool, (...) edge distance)"""
+    clearance, gradient = terrain.edge_distance_and_gradient(heightmap, xy)
+    safe = (clearance >= params.margin) & terrain.gradient_at_most(*gradient, params.max_slope)
+    return safe, clearance
 
 
 def adapt_foothold(
@@ -141,8 +142,7 @@ def adapt_foothold(
     dtype = heightmap.heights.dtype
     offsets = _candidate_offsets(search_radius, dtype)
     candidates = nominal_xy[..., None, :] + heightmap.resolution * offsets  # (..., C, 2)
-    clearance = terrain.edge_distance(heightmap, candidates)
-    safe = _is_safe(heightmap, candidates, params, clearance)
+    safe, clearance = _is_safe(heightmap, candidates, params)
     # Squared offsets are integers (cells^2); the clearance term lies in [0, 0.49] and only breaks
     # ties between candidates at the same distance.
     cap = terrain.EDGE_DISTANCE_CAP_CELLS * heightmap.resolution
@@ -258,7 +258,7 @@ def plan_footholds(
             positions=jnp.concatenate(
                 [locked_xy, terrain.height(heightmap, locked_xy)[:, None]], axis=-1),
             normals=terrain.normal(heightmap, locked_xy),
-            safe=_is_safe(heightmap, locked_xy, params),
+            safe=_is_safe(heightmap, locked_xy, params)[0],
         )
         planned = jax.tree.map(
             lambda h, p: jnp.where(current.reshape(current.shape + (1,) * (p.ndim - 2)), h, p),
