@@ -420,3 +420,41 @@ def test_late_swing_keeps_its_locked_foothold(setup):
         generator_params(foothold_lock=-0.5)
     with pytest.raises(ValueError, match="foothold_lock_distance"):
         generator_params(foothold_lock_distance=-0.01)
+
+
+def test_footholds_equal_those_of_the_arctangent_slope_test(setup, monkeypatch):
+    """The foothold search tests slopes as |grad h|^2 <= tan^2(max_slope); the plans equal,
+    bit for bit, those of the direct test arctan |grad h| <= max_slope, on terrains with edges
+    and steep walls and at random states and commands."""
+    _, model, x0, feet0 = setup
+    from nmpc_jax.reference import stepping
+
+    def arctangent_test(heightmap, xy, params):
+        clearance = terrain.edge_distance(heightmap, xy)
+        slope = terrain.slope(heightmap, xy)
+        return (clearance >= params.margin) & (slope <= params.max_slope), clearance
+
+    rng = np.random.default_rng(11)
+    params = generator_params(max_slope=math.radians(30.0))  # the chimney's walls are too steep
+    for hm in (terrain.pallets(), terrain.v_chimney()):
+        fast = jax.jit(generate, static_argnames="horizon")
+        with monkeypatch.context() as m:
+            m.setattr(stepping, "_is_safe", arctangent_test)
+            direct = jax.jit(generate, static_argnames="horizon")
+            states = []
+            for _ in range(6):
+                shift = np.array([rng.uniform(-0.3, 2.5), rng.uniform(-0.3, 0.3), 0.0])
+                x = x0.at[0:3].add(shift).at[8].set(rng.uniform(-0.6, 0.6))
+                command = make_command((rng.uniform(0.0, 0.5), rng.uniform(-0.2, 0.2)),
+                                       rng.uniform(-0.4, 0.4))
+                states.append((x, feet0 + shift, command))
+            planned = [direct(x, f, c, gait.initial_state(0.3), hm, model, params, horizon=N)[0]
+                       for x, f, c in states]
+        moved = 0
+        for (x, f, c), want in zip(states, planned):
+            got = fast(x, f, c, gait.initial_state(0.3), hm, model, params, horizon=N)[0]
+            for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+            nominal_z = np.asarray(got.foot_positions)[..., 2]
+            moved += int(np.any(nominal_z > 1e-6))
+        assert moved > 0  # some footholds lie on a pallet or a wall
