@@ -282,13 +282,6 @@ def slope(hm: Heightmap, xy: Array) -> Array:
     return jnp.arctan(jnp.linalg.norm(g, axis=-1))
 
 
-def slope_at_most(hm: Heightmap, xy: Array, max_slope: Array) -> Array:
-    """``slope(hm, xy) <= max_slope`` without an arctangent per point (``gradient_at_most``).
-    xy (..., 2), max_slope () [rad] -> (...) bool"""
-    _check_points(xy)
-    return gradient_at_most(*_gradient_components(hm, jnp.asarray(xy)), max_slope)
-
-
 def gradient_at_most(dhdx: Array, dhdy: Array, max_slope: Array) -> Array:
     """Whether the surface with gradient (dhdx, dhdy) is inclined at most ``max_slope`` [rad]:
     |grad h|^2 <= tan^2(max_slope), the set of ``arctan |grad h| <= max_slope`` up to rounding
@@ -767,7 +760,6 @@ __all__ = [
     "rough_heights",
     "scene_heightmap",
     "slope",
-    "slope_at_most",
     "v_chimney",
     "with_heights",
 ]

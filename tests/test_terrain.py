@@ -123,7 +123,7 @@ def test_rough_terrain_is_seeded_and_vmappable():
     np.testing.assert_allclose(batched, np.stack([a, c]), atol=1e-12)
 
 
-def test_slope_at_most_is_the_slope_test_without_the_arctangent_and_one_query_serves_both():
+def test_gradient_at_most_is_the_slope_test_without_the_arctangent_and_one_query_serves_both():
     # Steep rough ground (slopes from 0 to beyond 60 degrees) and a chimney's 35-degree walls,
     # points inside and outside the maps; limits across the range, and the ends of it.
     maps = [terrain.rough(3, amplitude=0.12, correlation_length=0.05),
@@ -134,14 +134,16 @@ def test_slope_at_most_is_the_slope_test_without_the_arctangent_and_one_query_se
         xy = jnp.asarray(np.stack([rng.uniform(-1.5, 4.5, 3000), rng.uniform(-2.0, 2.0, 3000)],
                                   axis=-1))
         slope = np.asarray(terrain.slope(hm, xy))
+        _, gradient = terrain.edge_distance_and_gradient(hm, xy)
+        at_most = jax.jit(terrain.gradient_at_most)
         assert slope.max() > 0.6  # steep spots among the points
         for limit in limits:
-            fast = np.asarray(jax.jit(terrain.slope_at_most)(hm, xy, limit))
+            fast = np.asarray(at_most(*gradient, limit))
             # equal away from the limit itself (the two tests round differently there)
             clear = np.abs(slope - limit) > 1e-12
             np.testing.assert_array_equal(fast[clear], (slope <= limit)[clear], err_msg=limit)
-        assert np.all(np.asarray(terrain.slope_at_most(hm, xy, math.pi / 2)))
-        assert not np.any(np.asarray(terrain.slope_at_most(hm, xy, -1e-3)))
+        assert np.all(np.asarray(terrain.gradient_at_most(*gradient, math.pi / 2)))
+        assert not np.any(np.asarray(terrain.gradient_at_most(*gradient, -1e-3)))
         # the foothold search's query: the two fields from one interpolation, bit for bit
         distance, (dhdx, dhdy) = terrain.edge_distance_and_gradient(hm, xy)
         np.testing.assert_array_equal(distance, terrain.edge_distance(hm, xy))

@@ -22,6 +22,7 @@ kernels outside the loop + entering the loop + per IPM iteration a trip of the b
 python -m benchmarks.experiments.launch_floor RICCATI [TICKS] [JSON]; with ``--from JSON``
 it prints the prediction of a saved run."""
 import json
+import os
 import re
 import sys
 import time
@@ -32,11 +33,11 @@ import jax.numpy as jnp
 import numpy as np
 
 jax.config.update("jax_enable_x64", True)
-from benchmarks import common  # noqa: E402
+from benchmarks import common, phases  # noqa: E402
 from benchmarks.experiments import lockstep  # noqa: E402
 from nmpc_jax import controller  # noqa: E402
 
-REPEATS = int(__import__("os").environ.get("LAUNCH_FLOOR_REPEATS", 300))
+REPEATS = int(os.environ.get("LAUNCH_FLOOR_REPEATS", 300))
 CHAIN = (1, 16, 64, 128, 256)
 ALTERNATING = 128
 TRIPS = (1, 2, 4, 8)
@@ -81,12 +82,7 @@ def kernel_counts(hlo: str) -> dict:
 
 
 def _median_us(fn, *args) -> float:
-    out = []
-    for _ in range(REPEATS):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        out.append(time.perf_counter() - t0)
-    return 1e6 * float(np.median(out))
+    return phases._times(fn, *args, repeats=REPEATS)["median_us"]
 
 
 def _chain(x, k: int, a: float = 0.999):

@@ -1,7 +1,7 @@
 """Controllers timed in lockstep in the latency loop (untraced), for the controller experiments:
-each tick, every variant runs the tick's state (a numpy array, as a robot's state estimate on the
-host, so that its transfer to the device is in the tick); its dispatch, wait, read-back and total host
-times are recorded, and its output is checked against the loop's own tick (status, QP
+each tick, every variant runs the tick's state (a numpy array, as a robot's state estimate on
+the host, so that its transfer to the device is in the tick); its dispatch, wait, read-back and
+total host times are recorded, and its output is checked against the loop's own tick (status, QP
 iterations) and against the first variant's force."""
 import json
 import time

@@ -21,7 +21,6 @@ Both runs must come from the same sweep config (hash), else ValueError.
 
 from __future__ import annotations
 
-import json
 import pathlib
 
 import numpy as np
@@ -32,7 +31,7 @@ MAX_LISTED = 20
 
 
 def _manifests(out_dir: pathlib.Path) -> list[dict]:
-    manifests = [json.loads(p.read_text()) for p in sorted(out_dir.glob("manifest*.json"))]
+    manifests = runner.read_manifests(out_dir)
     if not manifests:
         raise ValueError(f"{out_dir}: no manifest*.json (not a sweep output directory).")
     return manifests
@@ -86,10 +85,10 @@ def compare(base_dir, other_dir, *, rtol: float = 1e-9, atol: float = 1e-12) -> 
         if a[k].dtype == object:
             close &= eq
         else:
-            close &= eq | (np.abs(a[k] - b[k]) <= atol + rtol * np.abs(a[k]))
             diff = np.abs(a[k] - b[k])
-            diff = diff[np.isfinite(diff)]
-            entry["max_abs_difference"] = float(diff.max()) if diff.size else 0.0
+            close &= eq | (diff <= atol + rtol * np.abs(a[k]))
+            finite = diff[np.isfinite(diff)]
+            entry["max_abs_difference"] = float(finite.max()) if finite.size else 0.0
         columns[k] = entry
     survived = (a["survived"] > 0.5) != (b["survived"] > 0.5)
     timing = {name: _timing(manifests[name], int(ids[name].size)) for name in tables}

@@ -408,6 +408,12 @@ def read_rows(out_dir) -> dict[str, np.ndarray]:
     return table
 
 
+def read_manifests(out_dir) -> list[dict]:
+    """The manifest of every part in ``out_dir`` (manifest*.json, sorted)."""
+    paths = sorted(pathlib.Path(out_dir).glob("manifest*.json"))
+    return [json.loads(p.read_text()) for p in paths]
+
+
 def _write_parquet(path: pathlib.Path, table: dict) -> None:
     """All rows as Parquet, where pyarrow is installed (the CSV parts stay the record)."""
     try:
@@ -429,7 +435,7 @@ def summarize(out_dir, config: SweepConfig, plot: bool = True) -> dict:
 
     out = pathlib.Path(out_dir)
     table = read_rows(out)
-    manifests = [json.loads(p.read_text()) for p in sorted(out.glob("manifest*.json"))]
+    manifests = read_manifests(out)
     digests = {m["config_hash"] for m in manifests}
     if digests != {config_hash(config)}:
         raise ValueError(f"{out}: manifests of other sweep configs ({sorted(digests)}).")
@@ -487,5 +493,5 @@ def summarize(out_dir, config: SweepConfig, plot: bool = True) -> dict:
 
 
 __all__ = ["base_controller", "chunk_program", "columns", "make_trials", "push_force",
-           "read_rows", "run_sweep", "scene_key", "sharded_program", "summarize", "trial_mesh",
+           "read_manifests", "read_rows", "run_sweep", "scene_key", "sharded_program", "summarize", "trial_mesh",
            "trial_terrains"]
