@@ -70,11 +70,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", action="store_true",
                    help="also time controller.Controller's tick (generator + RTI step as one "
                         "program on persistent buffers) and controller.PhasedController's "
-                        "feedback (the QP prepared ahead), in lockstep with the loop")
-    p.add_argument("--state-transfer", choices=["program", "in_place"], default="program",
+                        "feedback (the QP prepared ahead), each fed the loop's states after "
+                        "the loop, alone")
+    p.add_argument("--state-transfer", choices=["auto", "program", "in_place"], default="auto",
                    help="how the controllers get the measured state into their kept input "
-                        "buffer: a one-copy program (default) or written in place by the host "
-                        "(nmpc_jax.inplace)")
+                        "buffer: a one-copy program, written in place by the host "
+                        "(nmpc_jax.inplace), or auto (default: in place on an NVIDIA GPU)")
     _solver_args(p)
 
     p = sub.add_parser("floor", help="device rates, work per robot-step and the batched floor")

@@ -299,9 +299,9 @@ class ClosedLoop:
         x0 = self.to_solver(self.x_init)
         return Tick(0, ocp64, ocp, rti.init_state(ocp, x0), x0, self.x_init)
 
-    def controller(self, phased: bool = False, state_transfer: str = "program"):
+    def controller(self, phased: bool = False, state_transfer: str = "auto"):
         """A ``controller.Controller`` (``PhasedController`` if ``phased``) of this scenario, at
-        its first state (the loop's RTI dtype and options), to run in lockstep with the loop."""
+        its first state (the loop's RTI dtype and options), to be fed the loop's states."""
         cls = controller_lib.PhasedController if phased else controller_lib.Controller
         return cls(
             self.x_init, self.feet_init, self.command, self.gait_init, self.ground, self.model,

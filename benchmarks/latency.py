@@ -13,17 +13,22 @@ buffer; ``rti_step_packed_us``), on a buffer packed from the tick's inputs by a 
 that makes the inputs).  Its status and QP iterations are checked against the tick's own step
 (``packed_mismatches``: ticks where they differ).
 
-``controller`` also runs, in lockstep with the loop, a ``controller.Controller`` fed each tick's
-state: the reference generator and the RTI step as one program on persistent (donated)
-buffers, the call a deployed controller makes (``controller_tick_us``: generator and the
-read-back of its output to the host included; ``controller_ready_us``: until the output is on
-the device, before the read-back).  Its status and QP iterations are checked against the
-loop's (``controller_mismatches``).  It also runs a ``controller.PhasedController`` fed the same
-states: the RTI's feedback phase alone, from the state on the host to the force on the host
-(``phased_feedback_us``: the RTI latency of paper section VII, the QP prepared beforehand), and
-the preparation of the next tick, dispatched after it and waited for (``phased_prepare_us``).
-Its references start from the plan's predicted state, so its QP iterations are its own
-(``phased_qp_iterations``), not checked against the loop's."""
+``controller`` also feeds the loop's states (warm-up included), after the loop, to a
+``controller.Controller``: the reference generator and the RTI step as one program on persistent
+(donated) buffers, the call a deployed controller makes (``controller_tick_us``: from the state
+on the host, generator and the read-back of its output to the host included;
+``controller_ready_us``: until the output is on the device, before the read-back).  Its status
+and QP iterations are checked against the loop's (``controller_mismatches``).  Then the same
+states to a ``controller.PhasedController``: the RTI's feedback phase alone, from the state on
+the host to the force on the host (``phased_feedback_us``: the RTI latency of paper section VII,
+the QP prepared beforehand), and the preparation of the next tick, dispatched after it and
+waited for (``phased_prepare_us``).  Each controller runs alone, as on a robot, where no other
+program runs between its ticks.  Run in lockstep with the loop (before session 24), each tick
+followed the loop's own programs: an H100's tick then took 2.5 ms, against 0.93-0.96 ms for the
+same controller fed recorded states alone (``benchmarks.experiments.phased_latency``, the same
+machine; benchmarks/README, session 24).  ``state_transfer`` is the controllers' (the one used is
+recorded per row).  The phased controller's references start from the plan's predicted state,
+so its QP iterations are its own (``phased_qp_iterations``), not checked against the loop's."""
 
 from __future__ import annotations
 
@@ -49,7 +54,7 @@ class LatencyConfig:
     warm_repeats: int = 0
     packed: bool = False
     controller: bool = False
-    state_transfer: str = "program"
+    state_transfer: str = "auto"
     solver: common.SolverConfig = common.SolverConfig()
 
     def __post_init__(self):
@@ -62,28 +67,11 @@ def run_one(N: int, dtype: str, config: LatencyConfig, progress: bool = True) ->
     options = config.solver.options()
     loop = common.ClosedLoop(N, dtype, options)
     packed = {}
-    ctrl = phased = None
-    if config.controller:
-        ctrl = loop.controller(state_transfer=config.state_transfer)
-        phased = loop.controller(phased=True, state_transfer=config.state_transfer)
+    states = []  # each tick's state on the host (a robot's state estimate), warm-up included
 
     def on_tick(tick: common.Tick, record: dict) -> None:
-        if ctrl is not None:
-            x_host = np.asarray(tick.x0_64)  # a robot's state estimate is on the host
-            t0 = time.perf_counter()
-            ctrl.dispatch(x_host)
-            ctrl.ready()
-            t1 = time.perf_counter()
-            out = ctrl.result()
-            record["controller_tick_s"] = time.perf_counter() - t0
-            record["controller_ready_s"] = t1 - t0
-            record["controller_mismatch"] = int(
-                int(out.status) != record["status"]
-                or int(out.qp_iterations) != record["qp_iterations"])
-            out, t_feedback, t_prepare = common.timed_phased(phased, x_host)
-            record.update(phased_feedback_s=t_feedback, phased_prepare_s=t_prepare,
-                          phased_qp_iterations=int(out.qp_iterations),
-                          phased_status=int(out.status))
+        if config.controller:
+            states.append(np.asarray(tick.x0_64))
         if config.packed:
             if not packed:
                 packed["step"] = rti.PackedRTIStep(tick.ocp, tick.state, tick.x0, options)
@@ -105,9 +93,12 @@ def run_one(N: int, dtype: str, config: LatencyConfig, progress: bool = True) ->
         record.update(sqp_s=t_sqp, sqp_iterations=int(res.iterations),
                       sqp_qp_iterations=int(res.qp_iterations), sqp_status=int(res.status))
 
-    with Progress(config.warmup + config.ticks, f"latency N={N} {dtype}",
+    passes = 3 if config.controller else 1  # the loop, then the two controllers
+    with Progress(passes * (config.warmup + config.ticks), f"latency N={N} {dtype}",
                   enabled=progress) as bar:
         records = loop.run(config.ticks, warmup=config.warmup, on_tick=on_tick, progress=bar)
+        if config.controller:
+            transfer = _replay_controllers(loop, states, records, config.state_transfer, bar)
     col = lambda key: [r[key] for r in records]  # noqa: E731
     out = {
         "N": N, "dtype": dtype, "ticks": len(records), "warmup": config.warmup,
@@ -133,6 +124,7 @@ def run_one(N: int, dtype: str, config: LatencyConfig, progress: bool = True) ->
         out["packed_mismatches"] = int(np.sum(col("packed_mismatch")))
         raw += ["rti_step_packed_s", "pack_s"]
     if config.controller:
+        out["state_transfer"] = transfer
         out["controller_tick_us"] = common.summarize(col("controller_tick_s"), 1e6)
         out["controller_ready_us"] = common.summarize(col("controller_ready_s"), 1e6)
         out["controller_mismatches"] = int(np.sum(col("controller_mismatch")))
@@ -153,6 +145,38 @@ def run_one(N: int, dtype: str, config: LatencyConfig, progress: bool = True) ->
             sqp_status=common.status_counts(col("sqp_status")),
         )
     return out
+
+
+def _replay_controllers(loop: common.ClosedLoop, states: list, records: list[dict],
+                        state_transfer: str, bar) -> str:
+    """The loop's states fed to a ``Controller``, then to a ``PhasedController``, each alone
+    (module docstring); their figures go into the records of the ticks after the warm-up.
+    Returns the state transfer the controllers used."""
+    warmup = len(states) - len(records)
+    ctrl = loop.controller(state_transfer=state_transfer)
+    for t, x in enumerate(states):
+        t0 = time.perf_counter()
+        ctrl.dispatch(x)
+        ctrl.ready()
+        t1 = time.perf_counter()
+        out = ctrl.result()
+        t2 = time.perf_counter()
+        if t >= warmup:
+            record = records[t - warmup]
+            record.update(controller_tick_s=t2 - t0, controller_ready_s=t1 - t0,
+                          controller_mismatch=int(
+                              int(out.status) != record["status"]
+                              or int(out.qp_iterations) != record["qp_iterations"]))
+        bar.update()
+    phased = loop.controller(phased=True, state_transfer=state_transfer)
+    for t, x in enumerate(states):
+        out, t_feedback, t_prepare = common.timed_phased(phased, x)
+        if t >= warmup:
+            records[t - warmup].update(phased_feedback_s=t_feedback, phased_prepare_s=t_prepare,
+                                       phased_qp_iterations=int(out.qp_iterations),
+                                       phased_status=int(out.status))
+        bar.update()
+    return ctrl.state_transfer
 
 
 def run(config: LatencyConfig, progress: bool = True) -> dict:

@@ -45,6 +45,13 @@ def _machine(m: dict) -> str:
             f"1-min load {_f(load, 2)} → {_f(end, 2)}, commit {(m['git']['commit'] or '?')[:8]}")
 
 
+def _transfer_flag(c: dict) -> str:
+    """The controllers' --state-transfer (runs before session 24 used the program, then the
+    default; the default is now auto)."""
+    transfer = c.get("state_transfer", "program") if c.get("controller") else "auto"
+    return "" if transfer == "auto" else f" --state-transfer {transfer}"
+
+
 def _latency(r: dict) -> list[str]:
     c = r["config"]
     lines = ["| N | dtype | prepare µs | feedback µs | RTI step µs (min–max) | QP it. (max) | "
@@ -57,7 +64,7 @@ def _latency(r: dict) -> list[str]:
                f"{' --warm-repeats %d' % c['warm_repeats'] if c.get('warm_repeats') else ''}"
                f"{' --packed' if c.get('packed') else ''}"
                f"{' --controller' if c.get('controller') else ''}"
-               f"{' --state-transfer in_place' if c.get('state_transfer') == 'in_place' else ''}"
+               f"{_transfer_flag(c)}"
                f"{_solver_flags(c)}")
         s = x["rti_step_us"]
         warm = x.get("rti_step_warm_us")

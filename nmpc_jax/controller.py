@@ -11,8 +11,8 @@ Every buffer the tick's program touches keeps its address from tick to tick:
 - the carry (feet, gait phase, RTI state, command) lies in one buffer donated to the call, so
   the new carry is written where the old one was;
 - the measured state is first copied into a kept input buffer (a one-copy program on a donated
-  buffer, or with ``state_transfer="in_place"`` written there by the host without a JAX call,
-  ``nmpc_jax.inplace``), and the tick reads it there;
+  buffer, or written there by the host without a JAX call, ``nmpc_jax.inplace``: the default on
+  an NVIDIA GPU, ``state_transfer``), and the tick reads it there;
 - the tick writes its output (u0, status, iterations) into a kept, donated output buffer, which
   ``step`` reads back; on a GPU the output goes instead to page-locked host memory, written by
   the program itself, so reading it is a host copy (``host_output_memory``).
@@ -142,7 +142,7 @@ def _stage(kept: Array, x: Array) -> Array:
     return kept.at[:].set(x)
 
 
-_TRANSFERS = ("program", "in_place")
+_TRANSFERS = ("auto", "program", "in_place")
 
 
 def _check_transfer(state_transfer: str) -> None:
@@ -156,11 +156,21 @@ def _fresh(x: Array) -> Array:
 
 
 def _kept_input(x0: Array, state_transfer: str):
-    """The kept input buffer, and its ``InPlaceWriter`` for ``state_transfer="in_place"``."""
+    """The kept input buffer, its ``InPlaceWriter`` (None for the program transfer) and the
+    transfer used.  "auto" writes in place on a GPU whose CUDA driver the writer finds (an H100,
+    session 24: the tick 150-200 us faster, ``benchmarks.experiments.phased_latency``) and uses
+    the program elsewhere (on a CPU the two measured alike, session 23)."""
     kept = jax.block_until_ready(_fresh(x0))
     if state_transfer == "program":
-        return kept, None
-    return kept, inplace.InPlaceWriter(kept)
+        return kept, None, "program"
+    if state_transfer == "in_place":
+        return kept, inplace.InPlaceWriter(kept), "in_place"
+    if next(iter(kept.devices())).platform != "gpu":
+        return kept, None, "program"
+    try:
+        return kept, inplace.InPlaceWriter(kept), "in_place"
+    except ValueError:  # no CUDA driver (another GPU vendor): the program transfer
+        return kept, None, "program"
 
 
 class _ControllerBase:
@@ -172,7 +182,7 @@ class _ControllerBase:
                  gait_state: GaitState, heightmap: Heightmap, model: ModelData,
                  weights: Weights, params: generator.GeneratorParams, *, horizon: int,
                  dtype=None, options: rti.RTIOptions = rti.RTIOptions(),
-                 state_transfer: str = "program"):
+                 state_transfer: str = "auto"):
         data = ControllerData(heightmap, model, weights, params)
         x0, rti_dtype, ocp, first = self._start(x0, data, feet0, gait_state, command, horizon,
                                                 dtype, state_transfer)
@@ -199,7 +209,7 @@ class _ControllerBase:
         self._data = jax.device_put(data_flat)
         device = next(iter(self._data.devices()))
         self.output_memory = host_output_memory(device)
-        self._input, self._writer = _kept_input(x0, state_transfer)
+        self._input, self._writer, self.state_transfer = _kept_input(x0, state_transfer)
         self._out = jnp.zeros((_OUT_SIZE,), rti_dtype)
         return device
 
@@ -234,10 +244,11 @@ class Controller(_ControllerBase):
     RTI's (default: that of ``x0``); ``options``: the RTI's.  The first RTI state is
     ``rti.init_state`` at x0.  ``step(x)`` is ``dispatch(x)`` then ``result()``; a caller with
     other work in the period dispatches, works, then collects.  ``state_transfer``: how the
-    measured state reaches the kept input buffer, "program" (a one-copy program) or "in_place"
-    (written by the host in place, ``nmpc_jax.inplace``).  ``dispatch`` validates its state
-    (shape and dtype: ValueError) and the tick never raises inside: a failed QP is reported by
-    ``status`` with the previous plan's input.
+    measured state reaches the kept input buffer, "program" (a one-copy program), "in_place"
+    (written by the host in place, ``nmpc_jax.inplace``) or "auto" (the default: in place on an
+    NVIDIA GPU, the program elsewhere; the attribute ``state_transfer`` tells which).
+    ``dispatch`` validates its state (shape and dtype: ValueError) and the tick never raises
+    inside: a failed QP is reported by ``status`` with the previous plan's input.
     """
 
     def _build(self, data: ControllerData, x0: Array, feet0, gait_state, command, ocp, first,
@@ -372,10 +383,11 @@ class PhasedController(_ControllerBase):
     runs in the rest of the sampling period (``step(x)`` is ``feedback(x)`` then a dispatched
     ``prepare()``).  The constructor prepares the first tick.
 
-    The same arguments as ``Controller`` (``state_transfer`` included).  The plan differs from ``Controller``'s, whose
-    generator starts from the measured state: here the references (eq. 10) and footholds
-    start from the predicted one (``closed_loop.simulate_srbd(..., prepare_ahead=True)`` is the
-    same loop as a pure function).  Buffers keep their addresses as ``Controller``'s do.
+    The same arguments as ``Controller`` (``state_transfer`` included).  The plan differs from
+    ``Controller``'s, whose generator starts from the measured state: here the references
+    (eq. 10) and footholds start from the predicted one
+    (``closed_loop.simulate_srbd(..., prepare_ahead=True)`` is the same loop as a pure
+    function).  Buffers keep their addresses as ``Controller``'s do.
     """
 
     def _build(self, data: ControllerData, x0: Array, feet0, gait_state, command, ocp, first,

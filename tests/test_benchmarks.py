@@ -100,14 +100,14 @@ def test_latency_report_schema(tmp_path):
     assert len(row["per_tick"]["rti_step_packed_s"]) == 3
     # The packed step solved every tick as the tick's own step did.
     assert row["packed_mismatches"] == 0
-    # So did the controller, fed the loop's states in lockstep; its output was on the device
+    # So did the controller, fed the loop's states after the loop; its output was on the device
     # before it was on the host.
     assert row["controller_mismatches"] == 0
     ticks = row["per_tick"]
     assert all(0 < r <= t for r, t in zip(ticks["controller_ready_s"], ticks["controller_tick_s"]))
     assert sum(row["rti_status"].values()) == 3
     assert sum(row["phased_status"].values()) == 3 and len(ticks["phased_feedback_s"]) == 3
-    assert rep["config"]["state_transfer"] == "in_place"
+    assert rep["config"]["state_transfer"] == row["state_transfer"] == "in_place"
     with pytest.raises(ValueError, match="warm_repeats"):
         latency.LatencyConfig(warm_repeats=-1)
     table = report.markdown([rep])

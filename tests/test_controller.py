@@ -214,8 +214,12 @@ def test_phased_misuse_is_a_value_error_and_a_nan_state_a_status():
 
 @pytest.mark.parametrize("cls", [controller.Controller, controller.PhasedController])
 def test_in_place_state_transfer_gives_the_same_ticks(cls, reference_log):
-    a = cls(**_setup(), horizon=N)
+    a = cls(**_setup(), horizon=N, state_transfer="program")
     b = cls(**_setup(), horizon=N, state_transfer="in_place")
+    assert (a.state_transfer, b.state_transfer) == ("program", "in_place")
+    # the default, "auto", writes in place on an NVIDIA GPU only
+    assert cls(**_setup(), horizon=N).state_transfer == (
+        "in_place" if jax.default_backend() == "gpu" else "program")
     kept = b._input.unsafe_buffer_pointer()
     for t in range(3):
         x = np.asarray(reference_log.states[t])

@@ -15,7 +15,9 @@ def test_phased_latency_runs_every_variant(tmp_path):
     assert json.loads(path.read_text())["blocks"] == json.loads(json.dumps(out["blocks"]))
     variants = [(b["variant"], b["state_transfer"]) for b in out["blocks"]]
     expected = [(v, t) for t in ("program", "in_place") for v in ("one_program", "phased")]
-    assert variants == expected * 2
+    assert variants == expected * 2 and out["order"] == "interleaved"
+    # no card here: no clock samples
+    assert all(b["gpu"] is None for b in out["blocks"])
     assert out["period_s"] == 0.0005
     for block in out["blocks"]:
         # The loop's 5 warm-up states come first (dropped from the block's figures).
@@ -29,3 +31,21 @@ def test_phased_latency_runs_every_variant(tmp_path):
     for block in out["blocks"]:
         assert block["iterations"][0] == first[0]
         assert all(abs(a - b) <= 1 for a, b in zip(block["iterations"], first))
+    grouped = phased_latency._order(["A", "B"], "grouped")
+    assert grouped == ["A", "A", "B", "B"]
+    with pytest.raises(ValueError, match="ORDER"):
+        phased_latency._order(["A"], "shuffled")
+
+
+def test_gpu_sampler_summarises_a_block_span():
+    from benchmarks.experiments import phased_latency
+
+    sampler = phased_latency._GpuSampler()  # no card here: samples nothing
+    assert sampler.summary(0.0, 1e9) is None
+    row = lambda sm, state: [str(sm), "2619", state, "[N/A]", "3", "40"]  # noqa: E731
+    sampler.samples = [(1.0, row(1980, "P0")), (2.0, row(1200, "P2")), (3.0, row(1400, "P2")),
+                       (9.0, row(345, "P8")), (2.5, ["1980"])]  # a cut line is skipped
+    s = sampler.summary(0.5, 3.5)
+    assert s["samples"] == 3 and s["clocks.sm"] == 1400.0 and s["pstate"] == "P2"
+    assert s["power.draw"] == "[N/A]" and s["temperature.gpu"] == 40.0
+    sampler.close()

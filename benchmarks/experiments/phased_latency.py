@@ -3,7 +3,8 @@
 one-copy program or written in place (``state_transfer``), in blocks A B C D A B C D, so a
 machine whose speed drifts shows it as a difference between a variant's blocks.
 
-    python -m benchmarks.experiments.phased_latency RICCATI TICKS JSON [PERIOD_MS [TRANSFERS]]
+    python -m benchmarks.experiments.phased_latency RICCATI TICKS JSON [PERIOD_MS [TRANSFERS
+        [ORDER]]]
 
 The states are those of the benchmark's closed loop (HyQ trot, N = 50, float32), recorded first
 (its 5 warm-up ticks and then TICKS; each block's figures drop its first 5 ticks), each handed
@@ -14,11 +15,22 @@ sampling period).  PERIOD_MS > 0 starts the ticks on that period (the paper's is
 robot's loop does, so whatever the runtime does between calls (freeing buffers, the host thread
 going idle) happens between ticks as it would on the robot; 0 (default) runs them back to
 back.  TRANSFERS: the ``state_transfer`` values to run, comma-separated (default
-"program,in_place")."""
+"program,in_place").  ORDER: "interleaved" (default, A B C D A B C D) or "grouped" (A A B B C C
+D D: a drift that one variant sets off shows from its first block on).
+
+On an NVIDIA GPU with ``nvidia-smi`` on the PATH the card's clocks, performance state, power and
+utilisation are sampled every 100 ms by ``nvidia-smi`` (a separate process, reading only) and
+each block records their medians over its span (``gpu``): session 24's 40 ms run got slower
+from its third block on, for every variant, and a card lowering its clocks while idle between
+ticks would show there."""
 import json
+import shutil
+import subprocess
 import sys
+import threading
 import time
 
+import jax
 import numpy as np
 
 from benchmarks import common
@@ -33,22 +45,75 @@ def _wait_until(deadline: float) -> None:
         pass
 
 
+_GPU_QUERY = ("clocks.sm", "clocks.mem", "pstate", "power.draw", "utilization.gpu",
+              "temperature.gpu")
+
+
+class _GpuSampler:
+    """``nvidia-smi`` sampling the card every 100 ms in the background; ``summary(t0, t1)``: the
+    medians (the performance state's most frequent value) over a span of ``time.perf_counter``.
+    Nothing where there is no ``nvidia-smi`` or the backend is not a GPU."""
+
+    def __init__(self):
+        self.samples = []  # (perf_counter, [values])
+        self._proc = None
+        if jax.default_backend() != "gpu" or shutil.which("nvidia-smi") is None:
+            return
+        self._proc = subprocess.Popen(
+            ["nvidia-smi", f"--query-gpu={','.join(_GPU_QUERY)}",
+             "--format=csv,noheader,nounits", "-lms", "100"],
+            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self):
+        for line in self._proc.stdout:
+            self.samples.append((time.perf_counter(), [v.strip() for v in line.split(",")]))
+
+    def summary(self, t0: float, t1: float) -> dict | None:
+        rows = [v for t, v in list(self.samples) if t0 <= t <= t1 and len(v) == len(_GPU_QUERY)]
+        if not rows:
+            return None
+        out = {"samples": len(rows)}
+        for i, key in enumerate(_GPU_QUERY):
+            values = [r[i] for r in rows]
+            try:
+                out[key] = float(np.median([float(v) for v in values]))
+            except ValueError:  # the performance state ("P0") and "[N/A]" values
+                out[key] = max(set(values), key=values.count)
+        return out
+
+    def close(self):
+        if self._proc is not None:
+            self._proc.terminate()
+
+
+def _order(variants: list, order: str) -> list:
+    if order == "interleaved":
+        return variants * 2
+    if order == "grouped":
+        return [v for v in variants for _ in range(2)]
+    raise ValueError(f"ORDER must be interleaved or grouped, got {order!r}.")
+
+
 def main(argv: list[str]) -> dict:
     riccati = argv[1] if len(argv) > 1 else "auto"
     ticks = int(argv[2]) if len(argv) > 2 else 100
     path = argv[3] if len(argv) > 3 else None
     period = float(argv[4]) * 1e-3 if len(argv) > 4 else 0.0
     transfers = argv[5].split(",") if len(argv) > 5 else ["program", "in_place"]
+    order = argv[6] if len(argv) > 6 else "interleaved"
+    variants = _order([(phased, transfer) for transfer in transfers for phased in (False, True)],
+                      order)
     loop = common.ClosedLoop(50, "float32", common.SolverConfig(riccati=riccati).options())
     states = []
     loop.run(ticks, warmup=5, on_tick=lambda tick, rec: states.append(np.asarray(tick.x0_64)))
     out = {"machine": common.machine_info(), "riccati": riccati, "ticks": ticks,
-           "period_s": period, "blocks": []}
-    variants = [(phased, transfer) for transfer in transfers for phased in (False, True)]
-    for block in range(2 * len(variants)):
-        phased, transfer = variants[block % len(variants)]
+           "period_s": period, "order": order, "blocks": []}
+    sampler = _GpuSampler()
+    for block, (phased, transfer) in enumerate(variants):
         ctrl = loop.controller(phased=phased, state_transfer=transfer)
-        rec = {"variant": "phased" if phased else "one_program", "state_transfer": transfer,
+        rec = {"variant": "phased" if phased else "one_program",
+               "state_transfer": ctrl.state_transfer,
                "tick_us": [], "prepare_us": [], "iterations": [], "status": []}
         start = time.perf_counter()
         for i, x in enumerate(states):
@@ -64,6 +129,7 @@ def main(argv: list[str]) -> dict:
             rec["tick_us"].append(t_tick * 1e6)
             rec["iterations"].append(int(res.qp_iterations))
             rec["status"].append(int(res.status))
+        rec["gpu"] = sampler.summary(start, time.perf_counter())
         skip = 5  # the first ticks of a block (its programs' first calls)
         t = np.asarray(rec["tick_us"][skip:])
         rec["median_us"], rec["min_us"], rec["p90_us"] = (float(np.median(t)), float(t.min()),
@@ -74,8 +140,11 @@ def main(argv: list[str]) -> dict:
         print(f"block {block} {rec['variant']:12s} {transfer:9s} median {rec['median_us']:7.0f} min "
               f"{rec['min_us']:7.0f} p90 {rec['p90_us']:7.0f} us, iterations "
               f"{rec['iterations_mean']:.2f}"
-              + (f", prepare {rec['prepare_median_us']:.0f} us" if phased else ""), flush=True)
+              + (f", prepare {rec['prepare_median_us']:.0f} us" if phased else "")
+              + (f", SM clock {rec['gpu']['clocks.sm']:.0f} MHz {rec['gpu']['pstate']}"
+                 if rec["gpu"] else ""), flush=True)
         out["blocks"].append(rec)
+    sampler.close()
     if path:
         with open(path, "w") as f:
             json.dump(out, f, indent=1)
