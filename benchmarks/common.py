@@ -299,10 +299,12 @@ class ClosedLoop:
         x0 = self.to_solver(self.x_init)
         return Tick(0, ocp64, ocp, rti.init_state(ocp, x0), x0, self.x_init)
 
-    def controller(self, phased: bool = False, state_transfer: str = "auto"):
-        """A ``controller.Controller`` (``PhasedController`` if ``phased``) of this scenario, at
-        its first state (the loop's RTI dtype and options), to be fed the loop's states."""
-        cls = controller_lib.PhasedController if phased else controller_lib.Controller
+    def controller(self, phased: bool = False, state_transfer: str = "auto", cls=None):
+        """A ``controller.Controller`` (``PhasedController`` if ``phased``; ``cls`` if given, a
+        class with their arguments) of this scenario, at its first state (the loop's RTI dtype
+        and options), to be fed the loop's states."""
+        if cls is None:
+            cls = controller_lib.PhasedController if phased else controller_lib.Controller
         return cls(
             self.x_init, self.feet_init, self.command, self.gait_init, self.ground, self.model,
             self.weights, self.params, horizon=self.N, dtype=self.dtype, options=self.options,

@@ -401,10 +401,14 @@ class PhasedController(_ControllerBase):
         self._rti = self.config.rti.pack(first)
         self._prepared = jnp.zeros((self.config.prepared.size,), self.config.prepared.dtype)
         device = self._buffers(self.config.data.pack(data), x0, rti_dtype, state_transfer)
-        self._prepare, self._feedback = _phased_programs(self.config, device,
-                                                         self.output_memory)
+        self._programs(device)
         self._prepared_tick = False
         self.prepare()
+
+    def _programs(self, device) -> None:
+        """The jitted programs of ``prepare`` and ``feedback`` (shared by equal configs)."""
+        self._prepare, self._feedback = _phased_programs(self.config, device,
+                                                         self.output_memory)
 
     def prepare(self) -> None:
         """Dispatch the preparation of the next tick (no wait).  A second ``prepare`` before

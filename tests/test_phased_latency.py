@@ -31,6 +31,11 @@ def test_phased_latency_runs_every_variant(tmp_path):
     for block in out["blocks"]:
         assert block["iterations"][0] == first[0]
         assert all(abs(a - b) <= 1 for a, b in zip(block["iterations"], first))
+    # Both phases in one executable (benchmarks.experiments.merged_phases): the same ticks.
+    merged = phased_latency.main(["phased_latency", "auto", "7", "", "0", "in_place", "grouped",
+                                  "phased,phased_merged"])
+    assert [b["variant"] for b in merged["blocks"]] == ["phased"] * 2 + ["phased_merged"] * 2
+    assert len({tuple(b["iterations"]) for b in merged["blocks"]}) == 1
     grouped = phased_latency._order(["A", "B"], "grouped")
     assert grouped == ["A", "A", "B", "B"]
     with pytest.raises(ValueError, match="ORDER"):

@@ -1,7 +1,8 @@
 """Trace the controller's ticks in the latency loop and sum XLA's CUDA-graph updates inside
 them: python -m benchmarks.experiments.controller_trace OUTDIR RICCATI [TICKS [TAG
-[SPECULATIVE [phased]]]] (SPECULATIVE: ``IPMOptions.speculative_iterations``, default 0;
-``phased``: trace a ``PhasedController``, its feedback and its preparation, instead).
+[SPECULATIVE [phased|merged]]]] (SPECULATIVE: ``IPMOptions.speculative_iterations``, default
+0; ``phased``: trace a ``PhasedController``, its feedback and its preparation, instead;
+``merged``: ``merged_phases.MergedPhasedController``, both phases in one executable).
 
 Prints, per traced ``Controller.step`` call, its host time, the host time of the
 ``command_buffer::update`` events inside it (graphs re-recorded because buffer addresses moved)
@@ -19,6 +20,7 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 from benchmarks import common  # noqa: E402
+from benchmarks.experiments import merged_phases  # noqa: E402
 
 outdir, ric = sys.argv[1], sys.argv[2]
 os.makedirs(outdir, exist_ok=True)
@@ -27,9 +29,12 @@ tag = f"-{sys.argv[4]}" if len(sys.argv) > 4 else ""
 spec = int(sys.argv[5]) if len(sys.argv) > 5 else 0
 loop = common.ClosedLoop(50, "float32", common.SolverConfig(
     riccati=ric, speculative_iterations=spec).options())
-phased = len(sys.argv) > 6 and sys.argv[6] == "phased"
-ctrl = loop.controller(phased=phased)
-PROGRAMS = ("_feedback_program", "_prepare_program") if phased else ("_tick",)
+mode = sys.argv[6] if len(sys.argv) > 6 else "tick"
+phased = mode in ("phased", "merged")
+ctrl = loop.controller(phased=phased, cls=merged_phases.MergedPhasedController
+                       if mode == "merged" else None)
+PROGRAMS = {"phased": ("_feedback_program", "_prepare_program"),
+            "merged": ("_merged_program",)}.get(mode, ("_tick",))
 
 
 def on_tick(tick, record):

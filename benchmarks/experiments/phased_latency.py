@@ -4,7 +4,7 @@ one-copy program or written in place (``state_transfer``), in blocks A B C D A B
 machine whose speed drifts shows it as a difference between a variant's blocks.
 
     python -m benchmarks.experiments.phased_latency RICCATI TICKS JSON [PERIOD_MS [TRANSFERS
-        [ORDER]]]
+        [ORDER [KINDS]]]]
 
 The states are those of the benchmark's closed loop (HyQ trot, N = 50, float32), recorded first
 (its 5 warm-up ticks and then TICKS; each block's figures drop its first 5 ticks), each handed
@@ -16,7 +16,10 @@ robot's loop does, so whatever the runtime does between calls (freeing buffers, 
 going idle) happens between ticks as it would on the robot; 0 (default) runs them back to
 back.  TRANSFERS: the ``state_transfer`` values to run, comma-separated (default
 "program,in_place").  ORDER: "interleaved" (default, A B C D A B C D) or "grouped" (A A B B C C
-D D: a drift that one variant sets off shows from its first block on).
+D D: a drift that one variant sets off shows from its first block on).  KINDS: the controllers,
+comma-separated, of "one_program" (``Controller``), "phased" (``PhasedController``) and
+"phased_merged" (``merged_phases.MergedPhasedController``, both phases in one executable);
+default "one_program,phased".
 
 On an NVIDIA GPU with ``nvidia-smi`` on the PATH the card's clocks, performance state, power and
 utilisation are sampled every 100 ms by ``nvidia-smi`` (a separate process, reading only) and
@@ -34,6 +37,8 @@ import jax
 import numpy as np
 
 from benchmarks import common
+from benchmarks.experiments import merged_phases
+from nmpc_jax import controller
 
 
 def _wait_until(deadline: float) -> None:
@@ -87,6 +92,10 @@ class _GpuSampler:
             self._proc.terminate()
 
 
+_KINDS = {"one_program": controller.Controller, "phased": controller.PhasedController,
+          "phased_merged": merged_phases.MergedPhasedController}
+
+
 def _order(variants: list, order: str) -> list:
     if order == "interleaved":
         return variants * 2
@@ -102,17 +111,20 @@ def main(argv: list[str]) -> dict:
     period = float(argv[4]) * 1e-3 if len(argv) > 4 else 0.0
     transfers = argv[5].split(",") if len(argv) > 5 else ["program", "in_place"]
     order = argv[6] if len(argv) > 6 else "interleaved"
-    variants = _order([(phased, transfer) for transfer in transfers for phased in (False, True)],
-                      order)
+    kinds = argv[7].split(",") if len(argv) > 7 else ["one_program", "phased"]
+    if not set(kinds) <= set(_KINDS):
+        raise ValueError(f"KINDS must be among {sorted(_KINDS)}, got {kinds}.")
+    variants = _order([(kind, transfer) for transfer in transfers for kind in kinds], order)
     loop = common.ClosedLoop(50, "float32", common.SolverConfig(riccati=riccati).options())
     states = []
     loop.run(ticks, warmup=5, on_tick=lambda tick, rec: states.append(np.asarray(tick.x0_64)))
     out = {"machine": common.machine_info(), "riccati": riccati, "ticks": ticks,
            "period_s": period, "order": order, "blocks": []}
     sampler = _GpuSampler()
-    for block, (phased, transfer) in enumerate(variants):
-        ctrl = loop.controller(phased=phased, state_transfer=transfer)
-        rec = {"variant": "phased" if phased else "one_program",
+    for block, (kind, transfer) in enumerate(variants):
+        phased = kind != "one_program"
+        ctrl = loop.controller(state_transfer=transfer, cls=_KINDS[kind])
+        rec = {"variant": kind,
                "state_transfer": ctrl.state_transfer,
                "tick_us": [], "prepare_us": [], "iterations": [], "status": []}
         start = time.perf_counter()
