@@ -18,7 +18,7 @@ def test_phased_latency_runs_every_variant(tmp_path):
     assert variants == expected * 2 and out["order"] == "interleaved"
     # no card here: no clock samples
     assert all(b["gpu"] is None for b in out["blocks"])
-    assert out["period_s"] == 0.0005
+    assert out["periods_s"] == [0.0005] and {b["period_s"] for b in out["blocks"]} == {0.0005}
     for block in out["blocks"]:
         # The loop's 5 warm-up states come first (dropped from the block's figures).
         assert len(block["tick_us"]) == 7 + 5 and set(block["status"]) == {0}
@@ -36,10 +36,29 @@ def test_phased_latency_runs_every_variant(tmp_path):
                                   "phased,phased_merged"])
     assert [b["variant"] for b in merged["blocks"]] == ["phased"] * 2 + ["phased_merged"] * 2
     assert len({tuple(b["iterations"]) for b in merged["blocks"]}) == 1
+    # On a period, prepared just before each state (the constructor prepared the first).
+    late = phased_latency.main(["phased_latency", "auto", "7", "", "0.5", "in_place", "interleaved",
+                                "phased", "spin", "before"])
+    assert late["prepare"] == "before" and late["wait"] == "spin"
+    for block in late["blocks"]:
+        assert block["prepare_us"][0] == 0.0 and min(block["prepare_us"][1:]) > 0.0
+        assert block["iterations"] == merged["blocks"][0]["iterations"]
     grouped = phased_latency._order(["A", "B"], "grouped")
     assert grouped == ["A", "A", "B", "B"]
     with pytest.raises(ValueError, match="ORDER"):
         phased_latency._order(["A"], "shuffled")
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["0", "in_place", "interleaved", "phased", "nap"], "WAIT"),
+    (["0", "in_place", "interleaved", "phased", "sleep", "during"], "PREPARE"),
+    (["0", "in_place", "interleaved", "phased_twice"], "KINDS"),
+])
+def test_bad_arguments_are_refused_before_any_run(argv, match):
+    from benchmarks.experiments import phased_latency
+
+    with pytest.raises(ValueError, match=match):
+        phased_latency.main(["phased_latency", "auto", "7", "", *argv])
 
 
 def test_gpu_sampler_summarises_a_block_span():

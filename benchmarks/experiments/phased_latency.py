@@ -4,7 +4,7 @@ one-copy program or written in place (``state_transfer``), in blocks A B C D A B
 machine whose speed drifts shows it as a difference between a variant's blocks.
 
     python -m benchmarks.experiments.phased_latency RICCATI TICKS JSON [PERIOD_MS [TRANSFERS
-        [ORDER [KINDS]]]]
+        [ORDER [KINDS [WAIT [PREPARE]]]]]]
 
 The states are those of the benchmark's closed loop (HyQ trot, N = 50, float32), recorded first
 (its 5 warm-up ticks and then TICKS; each block's figures drop its first 5 ticks), each handed
@@ -14,12 +14,18 @@ the next tick's ``prepare()`` dispatched and waited for (timed apart: it runs in
 sampling period).  PERIOD_MS > 0 starts the ticks on that period (the paper's is 40 ms), as a
 robot's loop does, so whatever the runtime does between calls (freeing buffers, the host thread
 going idle) happens between ticks as it would on the robot; 0 (default) runs them back to
-back.  TRANSFERS: the ``state_transfer`` values to run, comma-separated (default
+back; a comma-separated list (e.g. "0,40") runs every variant at each period, in the same
+interleaved order.  TRANSFERS: the ``state_transfer`` values to run, comma-separated (default
 "program,in_place").  ORDER: "interleaved" (default, A B C D A B C D) or "grouped" (A A B B C C
 D D: a drift that one variant sets off shows from its first block on).  KINDS: the controllers,
 comma-separated, of "one_program" (``Controller``), "phased" (``PhasedController``) and
 "phased_merged" (``merged_phases.MergedPhasedController``, both phases in one executable);
-default "one_program,phased".
+default "one_program,phased".  WAIT: how the host waits for the next tick of the period,
+"sleep" (default: ``time.sleep`` to 1 ms before it, then a spin) or "spin" (a spin over the whole
+period, as a real-time loop on a core of its own does).  PREPARE: when the phased controllers
+prepare the next tick on a period, "after" (default: right after the feedback, as ``step``
+does) or "before" (5 ms before the next tick's state, so the QP is fresh in the caches when
+the state comes).
 
 On an NVIDIA GPU with ``nvidia-smi`` on the PATH the card's clocks, performance state, power and
 utilisation are sampled every 100 ms by ``nvidia-smi`` (a separate process, reading only) and
@@ -41,10 +47,10 @@ from benchmarks.experiments import merged_phases
 from nmpc_jax import controller
 
 
-def _wait_until(deadline: float) -> None:
-    """Sleep to 1 ms before ``deadline``, then spin (time.sleep alone overshoots)."""
+def _wait_until(deadline: float, sleep: bool = True) -> None:
+    """Sleep to 1 ms before ``deadline`` (``sleep``), then spin (time.sleep alone overshoots)."""
     rest = deadline - time.perf_counter()
-    if rest > 1e-3:
+    if sleep and rest > 1e-3:
         time.sleep(rest - 1e-3)
     while time.perf_counter() < deadline:
         pass
@@ -92,6 +98,7 @@ class _GpuSampler:
             self._proc.terminate()
 
 
+_LEAD_S = 5e-3  # PREPARE "before": how long before the next tick's state the preparation starts
 _KINDS = {"one_program": controller.Controller, "phased": controller.PhasedController,
           "phased_merged": merged_phases.MergedPhasedController}
 
@@ -108,30 +115,50 @@ def main(argv: list[str]) -> dict:
     riccati = argv[1] if len(argv) > 1 else "auto"
     ticks = int(argv[2]) if len(argv) > 2 else 100
     path = argv[3] if len(argv) > 3 else None
-    period = float(argv[4]) * 1e-3 if len(argv) > 4 else 0.0
+    periods = [float(p) * 1e-3 for p in argv[4].split(",")] if len(argv) > 4 else [0.0]
     transfers = argv[5].split(",") if len(argv) > 5 else ["program", "in_place"]
     order = argv[6] if len(argv) > 6 else "interleaved"
     kinds = argv[7].split(",") if len(argv) > 7 else ["one_program", "phased"]
+    wait = argv[8] if len(argv) > 8 else "sleep"
+    prepare_late = (argv[9] if len(argv) > 9 else "after") == "before"
+    if len(argv) > 9 and argv[9] not in ("after", "before"):
+        raise ValueError(f"PREPARE must be after or before, got {argv[9]!r}.")
+    if wait not in ("sleep", "spin"):
+        raise ValueError(f"WAIT must be sleep or spin, got {wait!r}.")
     if not set(kinds) <= set(_KINDS):
         raise ValueError(f"KINDS must be among {sorted(_KINDS)}, got {kinds}.")
-    variants = _order([(kind, transfer) for transfer in transfers for kind in kinds], order)
+    variants = _order([(kind, transfer, period) for period in periods for transfer in transfers
+                       for kind in kinds], order)
     loop = common.ClosedLoop(50, "float32", common.SolverConfig(riccati=riccati).options())
     states = []
     loop.run(ticks, warmup=5, on_tick=lambda tick, rec: states.append(np.asarray(tick.x0_64)))
     out = {"machine": common.machine_info(), "riccati": riccati, "ticks": ticks,
-           "period_s": period, "order": order, "blocks": []}
+           "periods_s": periods, "order": order, "wait": wait,
+           "prepare": "before" if prepare_late else "after", "blocks": []}
     sampler = _GpuSampler()
-    for block, (kind, transfer) in enumerate(variants):
+    for block, (kind, transfer, period) in enumerate(variants):
         phased = kind != "one_program"
         ctrl = loop.controller(state_transfer=transfer, cls=_KINDS[kind])
-        rec = {"variant": kind,
-               "state_transfer": ctrl.state_transfer,
+        rec = {"variant": kind, "state_transfer": ctrl.state_transfer, "period_s": period,
                "tick_us": [], "prepare_us": [], "iterations": [], "status": []}
         start = time.perf_counter()
         for i, x in enumerate(states):
+            late = phased and prepare_late and period > 0
+            if late and i > 0:  # the constructor prepared tick 0
+                _wait_until(start + i * period - _LEAD_S, sleep=wait == "sleep")
+                t0 = time.perf_counter()
+                ctrl.prepare()
+                ctrl.wait_prepared()
+                rec["prepare_us"].append((time.perf_counter() - t0) * 1e6)
+            elif late:
+                rec["prepare_us"].append(0.0)  # dropped with the block's first ticks
             if period:
-                _wait_until(start + i * period)
-            if phased:
+                _wait_until(start + i * period, sleep=wait == "sleep")
+            if late:
+                t0 = time.perf_counter()
+                res = ctrl.feedback(x)
+                t_tick = time.perf_counter() - t0
+            elif phased:
                 res, t_tick, t_prepare = common.timed_phased(ctrl, x)
                 rec["prepare_us"].append(t_prepare * 1e6)
             else:
@@ -149,7 +176,7 @@ def main(argv: list[str]) -> dict:
         rec["iterations_mean"] = float(np.mean(rec["iterations"][skip:]))
         if phased:
             rec["prepare_median_us"] = float(np.median(rec["prepare_us"][skip:]))
-        print(f"block {block} {rec['variant']:12s} {transfer:9s} median {rec['median_us']:7.0f} min "
+        print(f"block {block} {rec['variant']:13s} {transfer:9s} {period * 1e3:4.0f} ms median {rec['median_us']:7.0f} min "
               f"{rec['min_us']:7.0f} p90 {rec['p90_us']:7.0f} us, iterations "
               f"{rec['iterations_mean']:.2f}"
               + (f", prepare {rec['prepare_median_us']:.0f} us" if phased else "")
