@@ -158,7 +158,7 @@ def _fresh(x: Array) -> Array:
 def _kept_input(x0: Array, state_transfer: str):
     """The kept input buffer, its ``InPlaceWriter`` (None for the program transfer) and the
     transfer used.  "auto" writes in place on a GPU whose CUDA driver the writer finds (an H100,
-    session 24: the tick 150-200 us faster, ``benchmarks.experiments.phased_latency``) and uses
+    session 24: the tick 150-290 us faster, ``benchmarks.experiments.phased_latency``) and uses
     the program elsewhere (on a CPU the two measured alike, session 23)."""
     kept = jax.block_until_ready(_fresh(x0))
     if state_transfer == "program":
