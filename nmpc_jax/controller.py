@@ -161,15 +161,14 @@ def _kept_input(x0: Array, state_transfer: str):
     session 24: the tick 150-290 us faster, ``benchmarks.experiments.phased_latency``) and uses
     the program elsewhere (on a CPU the two measured alike, session 23)."""
     kept = jax.block_until_ready(_fresh(x0))
-    if state_transfer == "program":
-        return kept, None, "program"
-    if state_transfer == "in_place":
-        return kept, inplace.InPlaceWriter(kept), "in_place"
-    if next(iter(kept.devices())).platform != "gpu":
+    gpu = next(iter(kept.devices())).platform == "gpu"
+    if state_transfer == "program" or (state_transfer == "auto" and not gpu):
         return kept, None, "program"
     try:
         return kept, inplace.InPlaceWriter(kept), "in_place"
-    except ValueError:  # no CUDA driver (another GPU vendor): the program transfer
+    except ValueError:  # no CUDA driver (another GPU vendor): "auto" takes the program
+        if state_transfer == "in_place":
+            raise
         return kept, None, "program"
 
 
@@ -406,7 +405,8 @@ class PhasedController(_ControllerBase):
         self.prepare()
 
     def _programs(self, device) -> None:
-        """The jitted programs of ``prepare`` and ``feedback`` (shared by equal configs)."""
+        """The jitted programs of ``prepare`` and ``feedback`` (shared by equal configs), which
+        ``_run_prepare`` and ``_run_feedback`` call on the kept buffers."""
         self._prepare, self._feedback = _phased_programs(self.config, device,
                                                          self.output_memory)
 
@@ -415,9 +415,16 @@ class PhasedController(_ControllerBase):
         ``feedback`` is a ValueError (it would skip a tick of the gait)."""
         if self._prepared_tick:
             raise ValueError("the next tick is already prepared: call feedback(x) first.")
+        self._run_prepare()
+        self._prepared_tick = True
+
+    def _run_prepare(self) -> None:
         self._gen, self._prepared = self._prepare(self._gen, self._prepared, self._rti,
                                                   self._data)
-        self._prepared_tick = True
+
+    def _run_feedback(self) -> None:
+        self._rti, self._out = self._feedback(self._rti, self._out, self._prepared,
+                                              self._input)
 
     def wait_prepared(self) -> None:
         """Wait until the dispatched preparation is done."""
@@ -430,8 +437,7 @@ class PhasedController(_ControllerBase):
         if not self._prepared_tick:
             raise ValueError("no tick was prepared since the last feedback: call prepare().")
         self._put(x)
-        self._rti, self._out = self._feedback(self._rti, self._out, self._prepared,
-                                              self._input)
+        self._run_feedback()
         self._prepared_tick = False
         return self._output()
 

@@ -22,7 +22,6 @@ import jax.numpy as jnp
 from jax.sharding import SingleDeviceSharding
 
 from nmpc_jax import controller
-from nmpc_jax.controller import TickOutput
 
 
 def _merged_program(phase, gen_flat, prepared_flat, rti_flat, out_flat, data_flat, x, config):
@@ -59,24 +58,13 @@ class MergedPhasedController(controller.PhasedController):
     """``PhasedController`` (same arguments, same ticks) with its two programs as one."""
 
     def _programs(self, device) -> None:
-        self._phase = jnp.zeros((), jnp.int32) + 0  # a buffer of its own: the next call prepares
+        # a buffer of its own (0: the next call prepares)
+        self._phase = controller._fresh(jnp.zeros((), jnp.int32))
         self._merged = _program(self.config, device, self.output_memory)
 
-    def _call(self) -> None:
+    def _run_prepare(self) -> None:
         (self._phase, self._gen, self._prepared, self._rti, self._out) = self._merged(
             self._phase, self._gen, self._prepared, self._rti, self._out, self._data,
             self._input)
 
-    def prepare(self) -> None:
-        if self._prepared_tick:
-            raise ValueError("the next tick is already prepared: call feedback(x) first.")
-        self._call()
-        self._prepared_tick = True
-
-    def feedback(self, x) -> TickOutput:
-        if not self._prepared_tick:
-            raise ValueError("no tick was prepared since the last feedback: call prepare().")
-        self._put(x)
-        self._call()
-        self._prepared_tick = False
-        return self._output()
+    _run_feedback = _run_prepare  # the phase counter picks the branch

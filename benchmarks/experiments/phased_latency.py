@@ -120,9 +120,10 @@ def main(argv: list[str]) -> dict:
     order = argv[6] if len(argv) > 6 else "interleaved"
     kinds = argv[7].split(",") if len(argv) > 7 else ["one_program", "phased"]
     wait = argv[8] if len(argv) > 8 else "sleep"
-    prepare_late = (argv[9] if len(argv) > 9 else "after") == "before"
-    if len(argv) > 9 and argv[9] not in ("after", "before"):
-        raise ValueError(f"PREPARE must be after or before, got {argv[9]!r}.")
+    prepare = argv[9] if len(argv) > 9 else "after"
+    if prepare not in ("after", "before"):
+        raise ValueError(f"PREPARE must be after or before, got {prepare!r}.")
+    prepare_late = prepare == "before"
     if wait not in ("sleep", "spin"):
         raise ValueError(f"WAIT must be sleep or spin, got {wait!r}.")
     if not set(kinds) <= set(_KINDS):
@@ -134,7 +135,7 @@ def main(argv: list[str]) -> dict:
     loop.run(ticks, warmup=5, on_tick=lambda tick, rec: states.append(np.asarray(tick.x0_64)))
     out = {"machine": common.machine_info(), "riccati": riccati, "ticks": ticks,
            "periods_s": periods, "order": order, "wait": wait,
-           "prepare": "before" if prepare_late else "after", "blocks": []}
+           "prepare": prepare, "blocks": []}
     sampler = _GpuSampler()
     for block, (kind, transfer, period) in enumerate(variants):
         phased = kind != "one_program"
