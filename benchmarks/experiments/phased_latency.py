@@ -123,7 +123,6 @@ def main(argv: list[str]) -> dict:
     prepare = argv[9] if len(argv) > 9 else "after"
     if prepare not in ("after", "before"):
         raise ValueError(f"PREPARE must be after or before, got {prepare!r}.")
-    prepare_late = prepare == "before"
     if wait not in ("sleep", "spin"):
         raise ValueError(f"WAIT must be sleep or spin, got {wait!r}.")
     if not set(kinds) <= set(_KINDS):
@@ -139,12 +138,12 @@ def main(argv: list[str]) -> dict:
     sampler = _GpuSampler()
     for block, (kind, transfer, period) in enumerate(variants):
         phased = kind != "one_program"
+        late = phased and prepare == "before" and period > 0  # prepared just before each state
         ctrl = loop.controller(state_transfer=transfer, cls=_KINDS[kind])
         rec = {"variant": kind, "state_transfer": ctrl.state_transfer, "period_s": period,
                "tick_us": [], "prepare_us": [], "iterations": [], "status": []}
         start = time.perf_counter()
         for i, x in enumerate(states):
-            late = phased and prepare_late and period > 0
             if late and i > 0:  # the constructor prepared tick 0
                 _wait_until(start + i * period - _LEAD_S, sleep=wait == "sleep")
                 t0 = time.perf_counter()
